@@ -21,6 +21,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim-eval": ("sim_eval.cli", "physical plausibility metrics of motions in MuJoCo"),
     "render": ("sim_eval.render", "render a motion to MP4 (headless)"),
     "export": ("sim_eval.export", "export targets for humanoid tracking controllers"),
+    "calibrate": ("avatarposer.commands.calibrate", "measure a user's floor, height, body scale and device offsets"),
+    "live": ("avatarposer.commands.live", "live server for headsets (serve) and a real-time log client (replay)"),
+    "export-onnx": ("avatarposer.commands.export_onnx", "export the streaming network to ONNX for engines"),
+    "view": ("avatarposer.commands.view", "show a motion in the browser (viser)"),
 }
 
 

@@ -1,0 +1,1 @@
+"""Command-line layer: one module per ``avatarposer`` subcommand (``configure_parser``, ``run_command``)."""
