@@ -38,7 +38,7 @@ from .fk import forward_kinematics
 from .ik import IK_METHODS
 from .motion import DEFAULT_FPS, Motion
 from .rotations import matrix_to_axis_angle, matrix_to_rot6d, matrix_to_rot6d_np, rot6d_to_matrix, rot6d_to_matrix_np
-from .skeleton import HEAD, LEFT_WRIST, LOWER_BODY_JOINTS, NUM_JOINTS, RIGHT_WRIST
+from .skeleton import HEAD, LEFT_WRIST, LOWER_BODY_JOINTS, NEUTRAL_REST_JOINTS, NUM_JOINTS, RIGHT_WRIST
 
 WINDOW = 40  # frames of context, AvatarPoser's window at 60 fps
 MODEL_NAMES = ("avatarposer", "default")
@@ -108,6 +108,29 @@ class KVCache:
         return k, v
 
 
+class _StepCache:
+    """Fixed-shape keys and values of one stream, for the exported one-frame step graph.
+
+    ``keys`` and ``values`` are (layers, heads, window-1, head_dim): the last
+    ``window - 1`` frames, **newest last**; only the last ``length`` slots hold
+    frames (the others are masked out). :meth:`extend` has :class:`KVCache`'s
+    contract at batch 1 and one frame, so the network code is shared; the next
+    frame's cache is ``next_keys`` / ``next_values`` (the input shifted by one).
+    """
+
+    def __init__(self, keys: torch.Tensor, values: torch.Tensor):
+        self.past_keys, self.past_values = keys, values
+        self.next_keys: list[torch.Tensor | None] = [None] * keys.shape[0]
+        self.next_values: list[torch.Tensor | None] = [None] * keys.shape[0]
+
+    def extend(self, layer: int, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Past + new keys and values (1,H,window,Dh) for ``layer`` from the new frame's (1,H,1,Dh)."""
+        k = torch.cat([self.past_keys[layer][None], k], -2)
+        v = torch.cat([self.past_values[layer][None], v], -2)
+        self.next_keys[layer], self.next_values[layer] = k[0, :, 1:], v[0, :, 1:]
+        return k, v
+
+
 class _CausalBlock(nn.Module):
     """Pre-norm transformer block: causal multi-head self-attention and a GELU MLP."""
 
@@ -120,7 +143,8 @@ class _CausalBlock(nn.Module):
         self.norm2 = nn.LayerNorm(embed_dim)
         self.mlp = nn.Sequential(nn.Linear(embed_dim, ff_dim), nn.GELU(), nn.Linear(ff_dim, embed_dim))
 
-    def forward(self, x: torch.Tensor, attn_bias: torch.Tensor, cache: KVCache | None, layer: int) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, attn_bias: torch.Tensor, cache: "KVCache | _StepCache | None", layer: int
+                ) -> torch.Tensor:
         b, c, d = x.shape
         q, k, v = self.qkv(self.norm1(x)).view(b, c, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
         if cache is not None:
@@ -252,10 +276,42 @@ class CausalAvatarPoser(nn.Module):
             pelvis position relative to the head (B,T,3) [m] in the world frame (None
             unless ``regress_pelvis``).
         """
+        bias = self.attention_bias(0 if cache is None else cache.length, features.shape[1])
+        return self._forward(features, bias, cache)
+
+    def step(self, rotations: torch.Tensor, positions: torch.Tensor, past_keys: torch.Tensor,
+             past_values: torch.Tensor, past_length: torch.Tensor
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One streaming frame with a fixed-shape cache (:class:`_StepCache`): the exported ONNX graph.
+
+        Args:
+            rotations: (2,K,3,3) global tracker rotations of the previous and this frame.
+            positions: (2,K,3) [m] world tracker positions of the previous and this frame.
+            past_keys, past_values: (layers, heads, window-1, head_dim) of earlier frames, newest last.
+            past_length: (1,) int64, frames held in the cache (0 .. window-1); zeros and 0 start a stream.
+
+        Returns:
+            local rotations (22,3,3) of this frame (root = global orientation, world frame), the
+            next keys and values (same shape as the inputs) and the next length (1,) int64.
+        """
+        if self.pelvis_decoder is not None:
+            raise ValueError("the step graph does not support the pelvis-regression ablation")
+        features = tracker_features(rotations[None], positions[None])  # (1,1,18K)
+        past = self.window - 1
+        bias = self.attention_bias(past, 1)  # (H,1,window): the key in slot j is past - j frames old
+        empty = torch.arange(past + 1, device=past_length.device) < past - past_length  # slots not yet filled
+        cache = _StepCache(past_keys, past_values)
+        root, body, _ = self._forward(features, bias.masked_fill(empty, float("-inf")), cache)
+        return (pose_from_6d(root, body)[0, 0], torch.stack(cache.next_keys), torch.stack(cache.next_values),
+                torch.clamp(past_length + 1, max=past))
+
+    def _forward(self, features: torch.Tensor, bias: torch.Tensor, cache: KVCache | _StepCache | None
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """:meth:`forward_with_pelvis` with the attention bias (H,T,P+T) given."""
         cos, sin, _ = head_heading(features)
         x = (canonicalize_features(features) - self.feature_mean) / self.feature_std
         x = self.linear_embedding(x)
-        bias = self.attention_bias(0 if cache is None else cache.length, features.shape[1]).to(x.dtype)
+        bias = bias.to(x.dtype)
         for layer, block in enumerate(self.blocks):
             x = block(x, bias, cache, layer)
         x = self.final_norm(x)
@@ -359,7 +415,9 @@ def load_checkpoint(path: str | Path = "default") -> "Predictor":
             ckpt, where = _read(Path(file)), str(file)
     else:
         ckpt, where = _read(Path(path)), str(path)
-    return Predictor(model_from_checkpoint(ckpt, where), smoothing=ckpt.get("smoothing"))
+    rest = ckpt.get("training_rest_joints")
+    return Predictor(model_from_checkpoint(ckpt, where), smoothing=ckpt.get("smoothing"),
+                     training_rest_joints=None if rest is None else np.asarray(rest, dtype=np.float64))
 
 
 def load_official_state_dict(path: str | Path) -> AvatarPoser:
@@ -433,12 +491,17 @@ def smoothing_alpha(lower: float, upper: float) -> np.ndarray:
 class Predictor:
     """Causal full-body prediction with a trained network (use :func:`load_checkpoint`)."""
 
-    def __init__(self, model: nn.Module, chunk: int = 512, smoothing: np.ndarray | None = None):
+    def __init__(self, model: nn.Module, chunk: int = 512, smoothing: np.ndarray | None = None,
+                 training_rest_joints: np.ndarray | None = None):
         self.model = model.eval()
         self.chunk = chunk  # windows (faithful) or frames (causal) per forward pass
         self.pelvis_offsets: torch.Tensor | None = None  # set by predict() for a pelvis-regressing network
         # (22,) RotationSmoother weights stored with the checkpoint, or None for the raw network output.
         self.smoothing = None if smoothing is None else np.asarray(smoothing, dtype=np.float64)
+        # (22,3) [m] the body the network was trained on (checkpoint key ``training_rest_joints``):
+        # the template that calibration scales to a user, and the size network inputs are scaled to.
+        rest = NEUTRAL_REST_JOINTS if training_rest_joints is None else training_rest_joints
+        self.training_rest_joints = np.array(rest, dtype=np.float64).reshape(NUM_JOINTS, 3)
 
     @property
     def name(self) -> str:
@@ -481,14 +544,19 @@ class Predictor:
             root, body = (torch.cat(parts, 0) for parts in zip(*out))
         return pose_from_6d(root, body)
 
-    def predict_motion(self, signals: TrackerSignals, rest_joints: np.ndarray, ik: str = "fast") -> Motion:
+    def predict_motion(self, signals: TrackerSignals, rest_joints: np.ndarray, ik: str = "fast",
+                       body_scale: float = 1.0) -> Motion:
         """Full-body motion from tracker signals, causally.
 
         Args:
-            signals: head/wrist (and pelvis) poses, 60 fps, K = ``num_inputs`` trackers.
+            signals: head/wrist (and pelvis) poses, 60 fps, K = ``num_inputs`` trackers,
+                world frame with the floor at z = 0.
             rest_joints: (22,3) [m] the avatar's rest joints (body frame).
             ik: arm refinement so the wrists meet the trackers, one of ``'fast'``,
                 ``'adam'`` (the paper's), ``'none'``.
+            body_scale: the user's size over ``training_rest_joints``' (calibration's
+                ``body_scale``): the network sees tracker positions divided by it, at the
+                body size it was trained on; root placement and IK use ``rest_joints``.
 
         Returns:
             A Motion with the signals' T frames. Features start at frame 1 (frame 0
@@ -509,13 +577,15 @@ class Predictor:
             raise ValueError("need at least 2 tracker frames (features use the previous frame)")
         rot = torch.as_tensor(signals.rotations, dtype=torch.float32)
         pos = torch.as_tensor(signals.positions, dtype=torch.float32)
-        local = self.predict(tracker_features(rot, pos))
+        if not (np.isfinite(body_scale) and 0.3 <= body_scale <= 3.0):
+            raise ValueError(f"body_scale must be in [0.3, 3], got {body_scale}")
+        local = self.predict(tracker_features(rot, pos / body_scale))
         if self.smoothing is not None:
             local = torch.from_numpy(RotationSmoother(self.smoothing)(local.numpy())).float()
         local = torch.cat([local[:1], local], 0)
         rest = torch.as_tensor(np.asarray(rest_joints), dtype=torch.float32)
         if self.pelvis_offsets is not None:  # ablation: regressed pelvis, not the chain
-            offsets = torch.cat([self.pelvis_offsets[:1], self.pelvis_offsets], 0)
+            offsets = torch.cat([self.pelvis_offsets[:1], self.pelvis_offsets], 0) * body_scale
             trans = pos[:, expected.index(HEAD)] + offsets - rest[0]
         else:
             trans = root_translation(local, pos[:, expected.index(HEAD)], rest)

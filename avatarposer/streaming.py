@@ -1,8 +1,16 @@
 """Frame-by-frame (real-time) full-body prediction from live tracker poses.
 
-:class:`StreamingPoser` gives, frame after frame, what
-``Predictor.predict_motion`` gives offline for the same frames (frames 1..T-1;
-the first frame only primes the velocities), to float32 rounding.
+:class:`StreamingPoser` has two entry points:
+
+* :meth:`StreamingPoser.step` -- clean 60 Hz frames: gives, frame after frame, what
+  ``Predictor.predict_motion`` gives offline for the same frames (frames 1..T-1; the
+  first frame only primes the velocities), to float32 rounding.
+* :meth:`StreamingPoser.push` -- what a real device gives: frames at any rate with
+  timestamps, jitter and gaps, quaternions that may be NaN, zero or non-unit,
+  trackers marked lost, jumps and recentres. The network runs on a 60 Hz grid
+  (inputs interpolated onto it), the pose comes back at the input's timestamp
+  (rotations of the newest grid frame, root and arm IK from this frame's trackers),
+  always finite, with a status from :data:`STATUSES`.
 
 With the default :class:`~avatarposer.model.CausalAvatarPoser` each step runs
 the network on the new frame alone: :class:`CausalStep` is a numpy float32
@@ -21,11 +29,16 @@ import numpy as np
 import torch
 from scipy.special import erf
 
+import dataclasses
+
+from scipy.spatial.transform import Rotation
+
 from .features import tracked_joints, tracker_features
 from .ik import IK_METHODS, two_bone_ik
-from .rotations import rot6d_to_matrix_np
 from .model import HEAD_CHAIN, CausalAvatarPoser, Predictor, RotationSmoother, pose_from_6d
-from .skeleton import HEAD, LEFT_WRIST, PARENTS, RIGHT_WRIST
+from .motion import DEFAULT_FPS
+from .rotations import geodesic_angle_np, matrix_to_axis_angle_np, quaternion_to_matrix_np, rot6d_to_matrix_np
+from .skeleton import BODY_TO_WORLD, FOOT_JOINTS, HEAD, JOINT_NAMES, LEFT_WRIST, NUM_JOINTS, PARENTS, RIGHT_WRIST
 
 _INV_SQRT2 = 1 / math.sqrt(2)  # a Python float keeps float32 arrays float32
 
@@ -103,17 +116,74 @@ class CausalStep:
         return rot6d_to_matrix_np(np.concatenate([root.ravel(), body.astype(np.float64)]).reshape(22, 6))
 
 
+# Statuses of a pushed frame (StreamPose.status):
+#   ok        every tracker valid; the pose is predicted from this frame.
+#   degraded  predicted, but an input was repaired: a non-unit quaternion normalised, a wrist
+#             missing for <= HOLD_SECONDS carried with the head, velocities restarted after a
+#             gap > GAP_SECONDS, or a timestamp that did not increase (the previous pose again).
+#   lost      no usable input (head missing, a tracker glitching, or a tracker missing for longer
+#             than HOLD_SECONDS): the last good pose is held; after HOLD_SECONDS the next good
+#             frame restarts the stream.
+#   reset     the model state was (re)started at this frame: the first frame, a recentre, a gap
+#             over HOLD_SECONDS, or the first good frame after a loss over HOLD_SECONDS.
+STATUSES = ("ok", "degraded", "lost", "reset")
+HOLD_SECONDS = 0.5  # the last good pose is held this long, then the stream resets
+GAP_SECONDS = 0.1  # a longer pause between frames is a gap (velocities restart)
+JUMP_METRES = 0.5  # a tracker that moves further in one frame jumped (a glitch, or a recentre)
+RECENTRE_SHAPE_METRES = 0.1  # all trackers jumping with their distances kept to this is a recentre
+MAX_HEAD_TURN = np.radians(60.0)  # a head turn beyond this in one frame is a recentre (no neck turns that fast)
+# After frames without a good sample, the jump and turn limits grow by what a person can do meanwhile.
+MAX_TRACKER_SPEED = 5.0  # [m/s] fast hand motion
+MAX_HEAD_TURN_SPEED = np.radians(600.0)  # [rad/s] fast head turns
+QUATERNION_NORM_TOLERANCE = 0.01  # |1 - |q|| beyond this is reported (and normalised)
+MAX_POSITION_METRES = 1e3
+
+
+@dataclasses.dataclass
+class StreamPose:
+    """One output of :meth:`StreamingPoser.push`.
+
+    Attributes:
+        local_rotmats: (22,3,3) local rotations, root = global orientation (world).
+        trans: (3,) [m] AMASS translation (pelvis minus rest pelvis), world z-up, floor z = 0.
+        status: one of :data:`STATUSES`.
+        time: [s] the input frame's timestamp.
+        message: why the status is not ``ok`` ('' when it is).
+    """
+
+    local_rotmats: np.ndarray
+    trans: np.ndarray
+    status: str
+    time: float
+    message: str = ""
+
+    def axis_angle(self) -> np.ndarray:
+        """(22,3) local axis-angle [rad]."""
+        return matrix_to_axis_angle_np(self.local_rotmats)
+
+
+def _slerp(r0: np.ndarray, r1: np.ndarray, w: float) -> np.ndarray:
+    """(K,3,3) x2 -> (K,3,3) rotations a fraction ``w`` in [0,1] of the way from ``r0`` to ``r1``."""
+    if w >= 1 - 1e-9:
+        return r1
+    delta = Rotation.from_matrix(np.swapaxes(r0, -1, -2) @ r1).as_rotvec() * w
+    return r0 @ Rotation.from_rotvec(delta).as_matrix()
+
+
 class StreamingPoser:
-    """Stateful causal predictor: feed one tracker frame per :meth:`step`.
+    """Stateful causal predictor: feed one tracker frame per :meth:`step` (clean, 60 Hz)
+    or :meth:`push` (a real device: any rate, faults).
 
     Args:
         predictor: a loaded model (``load_checkpoint``).
         rest_joints: (22,3) [m] the avatar's rest joints (body frame).
         ik: ``'fast'`` (analytic two-bone arm IK) or ``'none'``; the iterative
             ``'adam'`` IK is for offline use (``Predictor.predict_motion``).
+        body_scale: the user's size over the network's training body
+            (``Calibration.body_scale``): the network sees positions divided by it.
     """
 
-    def __init__(self, predictor: Predictor, rest_joints: np.ndarray, ik: str = "fast"):
+    def __init__(self, predictor: Predictor, rest_joints: np.ndarray, ik: str = "fast", *, body_scale: float = 1.0):
         if ik not in ("fast", "none"):
             raise ValueError(f"streaming supports ik='fast' or 'none', got {ik!r}"
                              + (" (use Predictor.predict_motion for 'adam')" if ik in IK_METHODS else ""))
@@ -121,28 +191,48 @@ class StreamingPoser:
             raise ValueError("streaming does not support the pelvis-regression ablation; use Predictor.predict_motion")
         self.predictor = predictor
         self.model = predictor.model
-        self.rest_joints = np.asarray(rest_joints, dtype=np.float64)
-        if self.rest_joints.shape != (22, 3):
-            raise ValueError(f"rest_joints must have shape (22, 3), got {self.rest_joints.shape}")
         self.ik = ik
-        self._offsets = self.rest_joints - self.rest_joints[[0, *PARENTS[1:]]]
+        self.set_skeleton(rest_joints, body_scale)
         self._causal = CausalStep(self.model) if isinstance(self.model, CausalAvatarPoser) else None
         self._smoother = None if predictor.smoothing is None else RotationSmoother(predictor.smoothing)
         joints = tracked_joints(predictor.num_inputs)
+        self._joint_names = [JOINT_NAMES[j] for j in joints]
         self._head, self._hands = joints.index(HEAD), [joints.index(LEFT_WRIST), joints.index(RIGHT_WRIST)]
         self.reset()
+
+    def set_skeleton(self, rest_joints: np.ndarray, body_scale: float = 1.0) -> None:
+        """Use another avatar skeleton (22,3) [m] and body scale from now on (e.g. after calibration)."""
+        rest = np.asarray(rest_joints, dtype=np.float64)
+        if rest.shape != (NUM_JOINTS, 3) or not np.isfinite(rest).all():
+            raise ValueError(f"rest_joints must have shape (22, 3) and be finite, got {rest.shape}")
+        if not (np.isfinite(body_scale) and 0.3 <= body_scale <= 3.0):
+            raise ValueError(f"body_scale must be in [0.3, 3], got {body_scale}")
+        self.rest_joints, self.body_scale = rest, float(body_scale)
+        self._offsets = rest - rest[[0, *PARENTS[1:]]]
 
     def reset(self) -> None:
         """Forget all past frames (start a new stream)."""
         self._previous: tuple[np.ndarray, np.ndarray] | None = None
+        self._restart_model()
+        self._time: float | None = None  # last pushed timestamp
+        self._held: StreamPose | None = None  # last good output
+        self._good: tuple[float, np.ndarray, np.ndarray] | None = None  # last valid input: time, rotations, positions
+        self._wrist_last: dict[int, tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._restart_pending = True
+
+    def _restart_model(self) -> None:
         if self._causal is not None:
             self._causal.reset()
         if self._smoother is not None:
             self._smoother.reset()
         self._window: collections.deque[torch.Tensor] = collections.deque(maxlen=self.predictor.window)
+        self._tick: tuple[np.ndarray, np.ndarray] | None = None  # tracker pose at the last 60 Hz grid frame
+        self._next_tick = 0.0
+        self._local: np.ndarray | None = None  # newest network output (smoothed)
 
+    # ------------------------------------------------------------- clean 60 Hz frames ---
     def step(self, rotations: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """Pose of the avatar at the newest tracker frame.
+        """Pose of the avatar at the newest tracker frame (clean input at the model's 60 Hz).
 
         Args:
             rotations: (K,3,3) global tracker rotations, trackers ordered head,
@@ -161,16 +251,176 @@ class StreamingPoser:
         previous, self._previous = self._previous, (rotations, positions)
         if previous is None:
             return None
+        return self._place(self._network(previous, (rotations, positions)), rotations, positions)
+
+    def _network(self, previous: tuple[np.ndarray, np.ndarray], current: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """(22,3,3) smoothed local rotations for ``current`` given the ``previous`` 60 Hz frame."""
+        s = self.body_scale
+        prev, cur = (previous[0], previous[1] / s), (current[0], current[1] / s)
         if self._causal is not None:
-            local = self._causal(previous, rotations, positions)
+            local = self._causal(prev, *cur)
         else:
-            local = self._window_step(previous, rotations, positions)
+            local = self._window_step(prev, *cur)
         if self._smoother is not None:
             local = self._smoother(local[None])[0]
+        return local
+
+    def _place(self, local: np.ndarray, rotations: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Root translation from the tracked head, then arm IK onto the tracked wrists."""
         trans = positions[self._head] - self._head_offset(local)
         if self.ik == "fast":
             local = two_bone_ik(local[None], trans[None], self.rest_joints, positions[None, self._hands])[0]
         return local, trans
+
+    # ---------------------------------------------------------------- real devices ---
+    def push(self, positions: np.ndarray, quaternions: np.ndarray, time: float | None = None,
+             lost=None) -> StreamPose:
+        """Pose of the avatar at one device frame, at any rate, whatever the frame holds.
+
+        Args:
+            positions: (K,3) [m] world tracker positions (head, left wrist, right wrist[, pelvis]),
+                floor at z = 0; NaN for a tracker that has none.
+            quaternions: (K,4) wxyz world tracker rotations; zero, NaN or non-unit values are handled.
+            time: [s] the frame's timestamp (any rate, increasing); None: 1/60 s after the last.
+            lost: (K,) bool, trackers the device reports as not tracked.
+
+        Returns:
+            A :class:`StreamPose`, always finite, at this frame's time.
+        """
+        k = self.predictor.num_inputs
+        positions = np.asarray(positions, dtype=np.float64)
+        quaternions = np.asarray(quaternions, dtype=np.float64)
+        if positions.shape != (k, 3) or quaternions.shape != (k, 4):
+            raise ValueError(f"a {k}-input model needs positions ({k}, 3) and quaternions ({k}, 4), "
+                             f"got {positions.shape} and {quaternions.shape}")
+        lost = np.zeros(k, bool) if lost is None else np.asarray(lost, dtype=bool).reshape(k)
+        if time is None or not np.isfinite(time):
+            time = 0.0 if self._time is None else self._time + 1.0 / DEFAULT_FPS
+        time = float(time)
+        if self._time is not None and time <= self._time:
+            return self._hold(self._time, "degraded", f"timestamp {time:.4f} s did not increase")
+        silence = np.inf if self._time is None else time - self._time  # since the device's last frame
+        self._time = time
+
+        valid, rotations, notes = self._check(positions, quaternions, lost)
+        if not valid[self._head]:
+            return self._lost(time, f"head tracker {notes[self._head]}")
+        positions = positions.copy()
+        for w in self._hands:
+            if not valid[w]:
+                if not self._carry_wrist(w, time, rotations, positions):
+                    return self._lost(time, f"{self._joint_names[w]} tracker {notes[w]} for over {HOLD_SECONDS:g} s")
+                notes[w] = f"{notes[w]} (carried with the head)"
+        status, messages = ("degraded" if notes else "ok"), [f"{self._joint_names[i]} {n}" for i, n in notes.items()]
+
+        if self._restart_pending:
+            self._restart_model()
+            self._restart_pending = False
+            status, messages = "reset", ["stream (re)started", *messages]
+        elif self._good is not None:
+            t0, r0, p0 = self._good
+            dt = time - t0  # since the last good frame
+            extra = max(dt - 1.0 / DEFAULT_FPS, 0.0)  # missed frames since the last good one
+            jumped = np.linalg.norm(positions - p0, axis=-1) > JUMP_METRES + MAX_TRACKER_SPEED * extra
+            turn = float(geodesic_angle_np(r0[self._head], rotations[self._head]))
+            turned = turn > MAX_HEAD_TURN + MAX_HEAD_TURN_SPEED * extra
+            if dt > HOLD_SECONDS:
+                self._restart_model()
+                status, messages = "reset", [f"gap of {1000 * dt:.0f} ms", *messages]
+            elif silence <= GAP_SECONDS and (jumped.any() or turned):
+                jump = np.linalg.norm(positions - p0, axis=-1)
+                shape0 = np.linalg.norm(p0[:, None] - p0[None], axis=-1)
+                shape = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
+                rigid = np.abs(shape - shape0).max() < RECENTRE_SHAPE_METRES
+                if rigid and (jumped.all() or turned):
+                    self._restart_model()
+                    status, messages = "reset", [f"recentre (moved {jump.max():.2f} m, turned {np.degrees(turn):.0f} deg)"]
+                else:
+                    worst = int(np.argmax(jump))
+                    return self._lost(time, f"{self._joint_names[worst]} tracker jumped {jump[worst]:.2f} m in one frame")
+            elif dt > GAP_SECONDS:  # no interpolation across a gap: restart the velocities, keep the context
+                self._tick = None
+                status, messages = "degraded", [f"gap of {1000 * dt:.0f} ms", *messages]
+
+        self._advance(time, rotations, positions)
+        local, trans = self._place(self._local, rotations, positions)
+        if not (np.isfinite(local).all() and np.isfinite(trans).all()):
+            self._restart_pending = True
+            return self._lost(time, "the prediction was not finite; restarting")
+        self._good = (time, rotations, positions)
+        for w in self._hands:
+            if valid[w]:
+                self._wrist_last[w] = (time, rotations[self._head], positions[self._head], rotations[w], positions[w])
+        self._held = StreamPose(local, trans, status, time, "; ".join(messages))
+        return self._held
+
+    def _check(self, positions, quaternions, lost) -> tuple[np.ndarray, np.ndarray, dict[int, str]]:
+        """Per tracker: valid (K,) bool, rotations (K,3,3) (identity where invalid), and notes."""
+        finite = np.isfinite(positions).all(-1) & np.isfinite(quaternions).all(-1)
+        big = np.where(finite, np.abs(quaternions).max(-1), 0.0)  # scale first: |q| of 1e300 must not overflow
+        unit = quaternions / np.where(big > 0, big, 1.0)[:, None]
+        with np.errstate(over="ignore", invalid="ignore"):
+            norms = np.linalg.norm(unit, axis=-1) * big
+        notes: dict[int, str] = {}
+        valid = np.ones(len(positions), bool)
+        for i in range(len(positions)):
+            if lost[i]:
+                notes[i] = "marked lost"
+            elif not finite[i]:
+                notes[i] = "has NaN or inf values"
+            elif not norms[i] >= 1e-6:
+                notes[i] = "has a zero quaternion"
+            elif np.abs(positions[i]).max() > MAX_POSITION_METRES:
+                notes[i] = f"is {np.abs(positions[i]).max():.3g} m away"
+            else:
+                if abs(norms[i] - 1) > QUATERNION_NORM_TOLERANCE:
+                    notes[i] = f"quaternion of norm {norms[i]:.3g} normalised"
+                continue
+            valid[i] = False
+        unit = unit / np.where(valid, np.linalg.norm(np.where(valid[:, None], unit, 1.0), axis=-1), 1.0)[:, None]
+        q = np.where(valid[:, None], unit, [1.0, 0, 0, 0])
+        return valid, quaternion_to_matrix_np(q), notes
+
+    def _carry_wrist(self, w: int, time: float, rotations: np.ndarray, positions: np.ndarray) -> bool:
+        """Fill a missing wrist with its last good pose moved rigidly with the head; False after HOLD_SECONDS."""
+        last = self._wrist_last.get(w)
+        if last is None or time - last[0] > HOLD_SECONDS:
+            return False
+        _, r_head0, p_head0, r_w, p_w = last
+        move = rotations[self._head] @ r_head0.T
+        rotations[w] = move @ r_w
+        positions[w] = positions[self._head] + move @ (p_w - p_head0)
+        return True
+
+    def _advance(self, time: float, rotations: np.ndarray, positions: np.ndarray) -> None:
+        """Run the network on every 60 Hz grid frame up to ``time``, interpolating from the last valid input."""
+        if self._tick is None:  # (re)start: zero velocity at this frame
+            self._tick, self._next_tick = (rotations, positions), time
+        while self._next_tick <= time + 1e-9:
+            if self._good is not None and self._next_tick < time - 1e-9 and self._good[0] < self._next_tick:
+                t0, r0, p0 = self._good
+                w = (self._next_tick - t0) / (time - t0)
+                frame = (_slerp(r0, rotations, w), p0 + w * (positions - p0))
+            else:
+                frame = (rotations, positions)
+            self._local = self._network(self._tick, frame)
+            self._tick = frame
+            self._next_tick += 1.0 / DEFAULT_FPS
+
+    def _lost(self, time: float, why: str) -> StreamPose:
+        """Hold the last good pose (status lost); after HOLD_SECONDS the next good frame restarts the stream."""
+        if self._good is None or time - self._good[0] > HOLD_SECONDS:
+            self._restart_pending = True
+        return self._hold(time, "lost", why)
+
+    def _hold(self, time: float, status: str, why: str) -> StreamPose:
+        if self._held is None:  # nothing predicted yet: the rest pose standing on the floor at the origin
+            local = np.broadcast_to(np.eye(3), (NUM_JOINTS, 3, 3)).copy()
+            local[0] = BODY_TO_WORLD
+            feet = (self.rest_joints[list(FOOT_JOINTS)] - self.rest_joints[0]) @ BODY_TO_WORLD.T
+            trans = np.array([0.0, 0.0, -feet[:, 2].min()]) - self.rest_joints[0]
+            self._held = StreamPose(local, trans, status, time, why)
+        return StreamPose(self._held.local_rotmats.copy(), self._held.trans.copy(), status, time, why)
 
     @torch.inference_mode()
     def _window_step(self, previous, rotations, positions) -> np.ndarray:

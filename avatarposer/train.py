@@ -236,6 +236,7 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
 
     def save() -> None:
         ckpt = {**checkpoint_state(model), "config": dataclasses.asdict(config), "step": step, "elapsed_s": elapsed,
+                "training_rest_joints": data.rest.median(0).values.double(),  # the training body (calibration template)
                 "optimizer": optimizer.state_dict(), "rng": {"sampler": generator.get_state(), "torch": torch.get_rng_state()}}
         with atomic_path(ckpt_path) as tmp:
             torch.save(ckpt, tmp)

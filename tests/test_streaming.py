@@ -97,3 +97,191 @@ def test_streaming_with_output_smoothing_equals_offline_prediction():
     assert np.abs(local - offline.local_rotmats()[1:]).max() < 1e-4
     unsmoothed = Predictor(predictor.model).predict_motion(signals, NEUTRAL_REST_JOINTS, ik="fast")
     assert np.abs(unsmoothed.local_rotmats()[2:, 1] - offline.local_rotmats()[2:, 1]).max() > 1e-3
+
+
+# ------------------------------------------------------------------ push: real devices ---
+
+from avatarposer.rotations import matrix_to_quaternion_np  # noqa: E402
+from avatarposer.streaming import HOLD_SECONDS, STATUSES  # noqa: E402
+
+
+def _device_frames(frames=90, fps=60.0, seed=0):
+    """(T,) times, (T,3,3) positions, (T,3,4) wxyz quaternions of a smooth motion sampled at ``fps``."""
+    motion = _motion(int(frames * 60 / fps) + 2, seed)
+    sig = TrackerSignals.from_motion(motion)
+    t60 = np.arange(len(sig.positions)) / 60
+    times = np.arange(frames) / fps
+    from scipy.interpolate import interp1d
+    from scipy.spatial.transform import Rotation, Slerp
+
+    pos = interp1d(t60, sig.positions, axis=0)(times)
+    quat = np.stack([matrix_to_quaternion_np(Rotation.as_matrix(Slerp(t60, Rotation.from_matrix(sig.rotations[:, k]))(times)))
+                     for k in range(3)], 1)
+    return times, pos, quat
+
+
+def _push_all(stream, times, pos, quat, lost=None):
+    return [stream.push(pos[i], quat[i], times[i], None if lost is None else lost[i]) for i in range(len(times))]
+
+
+def test_push_clean_stream_is_ok_and_matches_step():
+    predictor = _predictor("default")
+    times, pos, quat = _device_frames(130)
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, quat)
+    assert out[0].status == "reset" and all(o.status == "ok" for o in out[1:]), [o.message for o in out if o.status != "ok"]
+    stepper = StreamingPoser(predictor, NEUTRAL_REST_JOINTS)
+    from avatarposer.rotations import quaternion_to_matrix_np
+
+    stepped = [stepper.step(quaternion_to_matrix_np(q), p) for q, p in zip(quat, pos)]
+    # push primes its first frame with zero velocity: one extra cached frame, whose influence fades
+    # over the 3 layers' receptive field (3 x 39 frames).
+    err = [np.abs(o.local_rotmats - s[0]).max() for o, s in zip(out[120:], stepped[120:])]
+    assert max(err) < 0.01
+    np.testing.assert_allclose(out[-1].trans, stepped[-1][1], atol=0.02)
+
+
+@pytest.mark.parametrize("fps", [30.0, 72.0, 90.0, 120.0])
+def test_push_any_rate_gives_the_60hz_pose(fps):
+    predictor = _predictor("default")
+    t60, p60, q60 = _device_frames(120)
+    ref = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), t60, p60, q60)
+    times, pos, quat = _device_frames(int(2 * fps), fps)
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, quat)
+    assert all(o.status == "ok" for o in out[1:])
+    # Compare at the shared timestamps (multiples of the slower grid), after the context filled.
+    for o in out[len(out) // 2:]:
+        i = int(round(o.time * 60))
+        if abs(i / 60 - o.time) < 1e-6:
+            np.testing.assert_allclose(o.local_rotmats, ref[i].local_rotmats, atol=0.05)
+            np.testing.assert_allclose(o.trans, ref[i].trans, atol=5e-3)
+
+
+def test_push_nan_and_zero_quaternion_frames_never_poison_the_stream():
+    predictor = _predictor("default")
+    times, pos, quat = _device_frames(80)
+    clean = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, quat)
+    bad_pos, bad_quat = pos.copy(), quat.copy()
+    bad_pos[30, 1] = np.nan
+    bad_quat[40, 0] = 0.0
+    bad_quat[50, 2] = np.nan
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, bad_pos, bad_quat)
+    for o in out:
+        assert o.status in STATUSES and np.isfinite(o.local_rotmats).all() and np.isfinite(o.trans).all()
+    assert out[30].status == "degraded" and "carried" in out[30].message  # a wrist missing briefly: carried
+    assert out[40].status == "lost" and "zero quaternion" in out[40].message  # no head: the last pose held
+    np.testing.assert_array_equal(out[40].local_rotmats, out[39].local_rotmats)
+    assert out[50].status == "degraded"
+    assert all(o.status == "ok" for o in out[52:])
+    np.testing.assert_allclose(out[-1].local_rotmats, clean[-1].local_rotmats, atol=0.05)
+
+
+def test_push_non_unit_quaternion_is_normalised_and_flagged():
+    predictor = _predictor("default")
+    times, pos, quat = _device_frames(20)
+    scaled = quat.copy()
+    scaled[10] *= 1.7
+    a = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, quat)
+    b = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, scaled)
+    assert b[10].status == "degraded" and "norm 1.7" in b[10].message
+    np.testing.assert_allclose(b[10].local_rotmats, a[10].local_rotmats, atol=1e-9)
+
+
+def test_push_jump_is_held_then_resets_after_the_hold_time():
+    predictor = _predictor("default")
+    times, pos, quat = _device_frames(120)
+    jumped = pos.copy()
+    jumped[40, 2] += 10.0  # one frame: a glitch
+    jumped[60:, 1] += 10.0  # from frame 60 on: the left controller re-tracked 10 m away
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, jumped, quat)
+    assert out[40].status == "lost" and "jumped" in out[40].message
+    np.testing.assert_array_equal(out[40].trans, out[39].trans)
+    assert out[41].status == "ok"
+    held = [o for o in out[60:] if o.status == "lost"]
+    assert len(held) == pytest.approx(HOLD_SECONDS * 60, abs=2)
+    first_back = next(o for o in out[60:] if o.status != "lost")
+    assert first_back.status == "reset" and first_back.time - times[60] == pytest.approx(HOLD_SECONDS, abs=0.04)
+
+
+def test_push_recentre_resets_and_follows_the_new_frame():
+    predictor = _predictor("default")
+    times, pos, quat = _device_frames(90)
+    from scipy.spatial.transform import Rotation
+
+    turn = Rotation.from_euler("z", 90, degrees=True)
+    moved_pos, moved_quat = pos.copy(), quat.copy()
+    moved_pos[45:] = turn.apply(pos[45:].reshape(-1, 3)).reshape(-1, 3, 3) + [2.0, -1.0, 0.0]
+    wxyz = (turn * Rotation.from_quat(np.roll(quat[45:].reshape(-1, 4), -1, -1))).as_quat()
+    moved_quat[45:] = np.roll(wxyz, 1, -1).reshape(-1, 3, 4)
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, moved_pos, moved_quat)
+    assert out[45].status == "reset" and "recentre" in out[45].message
+    assert all(o.status == "ok" for o in out[46:])
+    # The avatar follows: its head ends where the head tracker is.
+    from avatarposer.fk import forward_kinematics_np
+
+    head = forward_kinematics_np(out[-1].local_rotmats[None], out[-1].trans[None], NEUTRAL_REST_JOINTS)[0][0, 15]
+    np.testing.assert_allclose(head, moved_pos[-1, 0], atol=1e-6)
+
+
+def test_push_gaps_and_time_going_back():
+    predictor = _predictor("default")
+    times, pos, quat = _device_frames(100)
+    times = times.copy()
+    times[40:] += 0.2  # a 217 ms gap: degraded
+    times[70:] += 0.8  # a long gap: reset
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, quat)
+    assert out[40].status == "degraded" and "gap of 217 ms" in out[40].message
+    assert out[41].status == "ok"
+    assert out[70].status == "reset" and "gap" in out[70].message
+    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS)
+    a = stream.push(pos[0], quat[0], 1.0)
+    b = stream.push(pos[1], quat[1], 0.9)
+    assert b.status == "degraded" and "did not increase" in b.message
+    np.testing.assert_array_equal(a.local_rotmats, b.local_rotmats)
+
+
+def test_push_head_lost_holds_up_to_half_a_second_then_restarts():
+    predictor = _predictor("default")
+    times, pos, quat = _device_frames(120)
+    lost = np.zeros((120, 3), bool)
+    lost[30:40, 0] = True  # 167 ms: held, then the stream goes on
+    lost[60:100, 0] = True  # 667 ms: held, then a restart
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, quat, lost)
+    assert all(o.status == "lost" for o in out[30:40]) and all(o.status == "lost" for o in out[60:100])
+    np.testing.assert_array_equal(out[99].local_rotmats, out[59].local_rotmats)
+    assert out[40].status == "degraded" and "gap" in out[40].message  # back after 167 ms: velocities restart
+    assert out[100].status == "reset"
+
+
+def test_push_outputs_are_always_finite_on_garbage():
+    from hypothesis import given, settings, strategies as st
+    from hypothesis.extra.numpy import arrays
+
+    predictor = _predictor("default")
+    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS)
+    floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
+    clock = iter(np.arange(10_000) / 90)
+
+    @settings(max_examples=200, deadline=None)
+    @given(arrays(np.float64, (3, 3), elements=floats), arrays(np.float64, (3, 4), elements=floats), st.booleans())
+    def check(p, q, lost):
+        o = stream.push(p, q, next(clock), [lost, False, False])
+        assert o.status in STATUSES
+        assert np.isfinite(o.local_rotmats).all() and np.isfinite(o.trans).all()
+
+    check()
+
+
+def test_push_rejects_wrong_shapes():
+    stream = StreamingPoser(_predictor("default"), NEUTRAL_REST_JOINTS)
+    with pytest.raises(ValueError, match=r"positions \(3, 3\) and quaternions \(3, 4\)"):
+        stream.push(np.zeros((2, 3)), np.zeros((3, 4)))
+
+
+def test_body_scale_feeds_the_network_the_training_size():
+    """A user twice the size, on a skeleton twice the size, with body_scale 2: the same rotations."""
+    predictor = _predictor("default")
+    times, pos, quat = _device_frames(50)
+    a = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, ik="none"), times, pos, quat)
+    b = _push_all(StreamingPoser(predictor, 2 * NEUTRAL_REST_JOINTS, ik="none", body_scale=2.0), times, 2 * pos, quat)
+    np.testing.assert_allclose(b[-1].local_rotmats, a[-1].local_rotmats, atol=1e-5)
+    np.testing.assert_allclose(b[-1].trans + 2 * NEUTRAL_REST_JOINTS[0], 2 * (a[-1].trans + NEUTRAL_REST_JOINTS[0]), atol=1e-5)
