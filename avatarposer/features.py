@@ -49,20 +49,42 @@ class TrackerSignals:
         rotations: (T,K,3,3) global rotation of each tracked joint (body frame -> world).
         positions: (T,K,3) [m] world positions.
         joints: the K SMPL joint indices tracked.
-        fps: frames per second.
+        fps: frames per second: the nominal rate when ``times`` is given.
+        times: (T,) [s] timestamps, finite and strictly increasing, or None for
+            uniform frames ``arange(T) / fps``.
+        missing: (T,K) bool, True where a tracker was lost (its rotation and
+            position are NaN there), or None when every value is present. Only
+            ``load_tracker_log(..., allow_missing=True)`` makes such signals; the
+            network needs them resampled first (``resample.resample_tracker_signals``
+            fills and flags them).
     """
 
     rotations: np.ndarray
     positions: np.ndarray
     joints: tuple[int, ...]
     fps: float
+    times: np.ndarray | None = None
+    missing: np.ndarray | None = None
 
     def __post_init__(self):
         t, k = self.positions.shape[:2]
         if self.rotations.shape != (t, k, 3, 3) or self.positions.shape != (t, k, 3) or len(self.joints) != k:
             raise ValueError(f"TrackerSignals: inconsistent shapes rotations {self.rotations.shape}, "
                              f"positions {self.positions.shape}, joints {self.joints}")
-        bad = ~(np.isfinite(self.rotations).all((-1, -2, -3)) & np.isfinite(self.positions).all((-1, -2)))
+        if not (np.isfinite(self.fps) and self.fps > 0):
+            raise ValueError(f"TrackerSignals: fps must be a finite rate > 0, got {self.fps}")
+        if self.times is not None:
+            self.times = np.asarray(self.times, dtype=np.float64)
+            _check_times(self.times, t, "TrackerSignals")
+        if self.missing is not None:
+            self.missing = np.asarray(self.missing)
+            if self.missing.shape != (t, k) or self.missing.dtype != bool:
+                raise ValueError(f"TrackerSignals: missing must be a ({t}, {k}) bool array, "
+                                 f"got {self.missing.dtype} {self.missing.shape}")
+        bad = ~(np.isfinite(self.rotations).all((-1, -2)) & np.isfinite(self.positions).all(-1))  # (T,K)
+        if self.missing is not None:
+            bad &= ~self.missing
+        bad = bad.any(-1)
         if bad.any():
             raise ValueError(f"TrackerSignals: NaN or inf tracker values at frames {np.flatnonzero(bad)[:10].tolist()}")
 
@@ -72,6 +94,37 @@ class TrackerSignals:
         joints = tracked_joints(num_inputs)
         pos, rot = motion.forward_kinematics()
         return cls(rot[:, list(joints)], pos[:, list(joints)], joints, motion.fps)
+
+    def frame_times(self) -> np.ndarray:
+        """(T,) [s] the timestamp of each frame: ``times``, else ``arange(T) / fps``."""
+        if self.times is not None:
+            return self.times.copy()
+        return np.arange(len(self.positions)) / self.fps
+
+
+def nominal_fps(times: np.ndarray) -> float:
+    """Nominal rate [Hz] of (T,) increasing timestamps [s], T >= 2, to 0.001 Hz.
+
+    1 / the median frame interval, refined by averaging the intervals within
+    +-50 % of that median: jitter averages out, while gaps and dropped frames do
+    not count.
+    """
+    dt = np.diff(np.asarray(times, dtype=np.float64))
+    median = np.median(dt)
+    return float(np.round(1.0 / dt[np.abs(dt - median) <= 0.5 * median].mean(), 3))
+
+
+def _check_times(times: np.ndarray, num_frames: int, where: str, error=ValueError) -> None:
+    """Raise ``error`` unless ``times`` is (num_frames,) finite and strictly increasing."""
+    if times.shape != (num_frames,):
+        raise error(f"{where}: time must have shape ({num_frames},) to match the frames, got {times.shape}")
+    bad = np.flatnonzero(~np.isfinite(times))
+    if bad.size:
+        raise error(f"{where}: time is NaN or inf at frames {bad[:10].tolist()}")
+    back = np.flatnonzero(np.diff(times) <= 0)
+    if back.size:
+        f = int(back[0]) + 1
+        raise error(f"{where}: time must strictly increase; frame {f} has {times[f]:.9g} s after {times[f - 1]:.9g} s")
 
 
 def tracker_features(rotations: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
@@ -104,12 +157,15 @@ def motion_features(motion: Motion, num_inputs: int = 3) -> np.ndarray:
 # ------------------------------------------------------------ tracker logs ---
 # A headset log gives, per frame, the world pose (z-up, metres) of the SMPL head
 # joint and both wrist joints (device-to-joint offsets applied by the user), as
-# position xyz and quaternion wxyz. Two layouts are read:
-#   .npz: positions (T,K,3), quaternions (T,K,4) wxyz, joints (K,) SMPL indices, fps
+# position xyz and quaternion wxyz, at any rate (docs/tracker_logs.md). Two layouts:
+#   .npz: positions (T,K,3), quaternions (T,K,4) wxyz, joints (K,) SMPL indices, and
+#         time (T,) [s] (any rate) or fps (uniform frames from t = 0), or both.
 #   .csv: a header "time,head_px,head_py,head_pz,head_qw,head_qx,head_qy,head_qz,
 #         left_wrist_px,...,right_wrist_qz" (SMPL joint names), time in seconds.
 
 _POSE_FIELDS = ("px", "py", "pz", "qw", "qx", "qy", "qz")
+MAX_POSITION = 1e3  # [m] a tracker coordinate beyond this is garbage (a unit or parse error), not a room
+_MIN_QUAT_NORM, _MAX_QUAT_NORM = 1e-6, 1e3  # quaternions are normalised; norms outside this are garbage
 
 
 class TrackerLogError(ValueError):
@@ -117,76 +173,231 @@ class TrackerLogError(ValueError):
 
 
 def save_tracker_log(signals: TrackerSignals, path) -> None:
-    """Write ``signals`` as a tracker log (.npz or .csv by suffix), atomically."""
+    """Write ``signals`` as a tracker log (.npz or .csv by suffix), atomically.
+
+    The CSV time column is ``signals.frame_times()``; the .npz gets ``fps`` and,
+    when ``signals.times`` is set, ``time``. Missing trackers are written as NaN.
+    """
     path = Path(path)
-    quat = matrix_to_quaternion_np(signals.rotations)
+    missing = signals.missing if signals.missing is not None else np.zeros(signals.positions.shape[:2], bool)
+    quat = matrix_to_quaternion_np(np.where(missing[..., None, None], np.eye(3), signals.rotations))
+    quat[missing] = np.nan
     if path.suffix == ".npz":
+        extra = {} if signals.times is None else {"time": signals.times}
         with atomic_path(path) as tmp:
-            np.savez(tmp, positions=signals.positions, quaternions=quat, joints=np.array(signals.joints), fps=signals.fps)
+            np.savez(tmp, positions=signals.positions, quaternions=quat, joints=np.array(signals.joints),
+                     fps=np.float64(signals.fps), **extra)
     elif path.suffix == ".csv":
         header = ["time"] + [f"{JOINT_NAMES[j]}_{f}" for j in signals.joints for f in _POSE_FIELDS]
-        t = np.arange(len(signals.positions)) / signals.fps
-        rows = np.concatenate([t[:, None], np.concatenate([signals.positions, quat], -1).reshape(len(t), -1)], 1)
-        write_text(path, ",".join(header) + "\n" + "\n".join(",".join(f"{v:.7g}" for v in r) for r in rows) + "\n")
+        values = np.concatenate([signals.positions, quat], -1).reshape(len(quat), -1)
+        lines = [",".join([f"{t:.12g}"] + [f"{v:.7g}" for v in row]) for t, row in zip(signals.frame_times(), values)]
+        write_text(path, ",".join(header) + "\n" + "\n".join(lines) + "\n")
     else:
         raise TrackerLogError(f"{path}: tracker logs must end in .npz or .csv")
 
 
-def load_tracker_log(path, num_inputs: int = 3) -> TrackerSignals:
-    """Read a tracker log (.npz or .csv, see above) into :class:`TrackerSignals`.
+def load_tracker_log(path, num_inputs: int = 3, *, allow_missing: bool = False) -> TrackerSignals:
+    """Read a tracker log (.npz or .csv, see above) at any rate into :class:`TrackerSignals`.
 
     The trackers of a ``num_inputs`` model (head, left wrist, right wrist[, pelvis])
-    are picked by SMPL joint; missing ones, NaN values or non-uniform time raise
-    :class:`TrackerLogError` naming the file.
+    are picked by SMPL joint. The log's timestamps become ``times`` (CSV ``time``
+    column, .npz ``time`` key; a .npz with ``fps`` only has ``times=None``) and
+    ``fps`` their nominal rate (:func:`nominal_fps`). Quaternions are normalised.
+
+    Args:
+        path: the .npz or .csv log.
+        num_inputs: 3 or 4 trackers.
+        allow_missing: keep frames where a tracker is NaN (a lost tracker, e.g. for
+            the stream replayer) and mark them in ``missing``; by default they are
+            an error, as an offline log should be complete. inf is always an error.
+
+    Raises:
+        TrackerLogError naming the file and the problem: not UTF-8 (line and byte
+        given), not a readable .npz (truncated, not a zip, pickled or object data,
+        which is never unpickled), empty, duplicate CSV columns, missing keys or
+        columns, bad shapes or dtypes, joints not 1-d SMPL indices, time NaN/inf or
+        not strictly increasing, fps <= 0 or not finite, fewer than 2 frames, NaN or
+        inf values, positions beyond ``MAX_POSITION`` m, zero or huge quaternions.
     """
     path = Path(path)
     if not path.is_file():
         raise TrackerLogError(f"{path}: no such tracker log")
     want = tracked_joints(num_inputs)
-    if path.suffix == ".npz":
-        with np.load(path) as f:
-            missing = [k for k in ("positions", "quaternions", "joints", "fps") if k not in f.files]
-            if missing:
-                raise TrackerLogError(f"{path}: missing keys {missing}")
-            pos, quat, joints, fps = f["positions"], f["quaternions"], [int(j) for j in f["joints"]], float(f["fps"])
-        if pos.ndim != 3 or pos.shape[1:] != (len(joints), 3) or quat.shape != (*pos.shape[:2], 4):
-            raise TrackerLogError(f"{path}: positions must be (T,K,3) and quaternions (T,K,4), got {pos.shape}, {quat.shape}")
-    elif path.suffix == ".csv":
-        lines = path.read_text().splitlines()
-        header = lines[0].split(",") if lines else []
-        if not header or header[0] != "time":
-            raise TrackerLogError(f"{path}: the first line must be a header starting with 'time'")
-        try:
-            table = np.array([[float(v) for v in line.split(",")] for line in lines[1:] if line.strip()])
-        except ValueError as exc:
-            raise TrackerLogError(f"{path}: non-numeric value ({exc})") from None
-        if table.ndim != 2 or table.shape[1] != len(header) or len(table) < 2:
-            raise TrackerLogError(f"{path}: need at least 2 rows of {len(header)} values")
-        joints, cols = [], []
-        for j in want:
-            names = [f"{JOINT_NAMES[j]}_{f}" for f in _POSE_FIELDS]
-            absent = [n for n in names if n not in header]
-            if absent:
-                raise TrackerLogError(f"{path}: missing columns {absent}")
-            joints.append(j)
-            cols.append([header.index(n) for n in names])
-        data = table[:, np.array(cols)]  # (T,K,7)
-        pos, quat = data[..., :3], data[..., 3:]
-        dt = np.diff(table[:, 0])
-        if (dt <= 0).any() or np.ptp(dt) > 0.1 * dt.mean():
-            raise TrackerLogError(f"{path}: time must increase at a constant rate (resample the log first)")
-        fps = round(1.0 / dt.mean(), 3)
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        pos, quat, joints, fps, times = _read_npz(path)
+    elif suffix == ".csv":
+        pos, quat, times = _read_csv(path, want)
+        joints, fps = list(want), None
     else:
         raise TrackerLogError(f"{path}: tracker logs must end in .npz or .csv")
+    return _log_signals(path, pos, quat, joints, fps, times, want, allow_missing)
+
+
+def _read_csv(path: Path, want: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """positions (T,K,3), quaternions (T,K,4) of the ``want`` trackers and time (T,) of a CSV log."""
+    data = path.read_bytes()
+    if not data.strip():
+        raise TrackerLogError(f"{path}: empty file")
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise TrackerLogError(f"{path}: not UTF-8 text: byte 0x{data[exc.start]:02x} on line {line} "
+                              f"(byte offset {exc.start})") from None
+    lines = text.splitlines()
+    header = [h.strip() for h in lines[0].split(",")]
+    dupes = sorted({h for h in header if header.count(h) > 1})
+    if dupes:
+        raise TrackerLogError(f"{path}: duplicate columns {dupes} in the header")
+    if "time" not in header:
+        raise TrackerLogError(f"{path}: the first line must be a header with a 'time' column, got {lines[0][:80]!r}")
+    cols = []
+    for j in want:
+        names = [f"{JOINT_NAMES[j]}_{f}" for f in _POSE_FIELDS]
+        absent = [n for n in names if n not in header]
+        if absent:
+            raise TrackerLogError(f"{path}: missing columns {absent}")
+        cols.append([header.index(n) for n in names])
+    rows, line_numbers = [], []
+    for number, line in enumerate(lines[1:], 2):
+        if not line.strip():
+            continue
+        values = line.split(",")
+        if len(values) != len(header):
+            raise TrackerLogError(f"{path}: line {number} has {len(values)} values, "
+                                  f"the header has {len(header)} columns")
+        try:
+            rows.append([float(v) for v in values])
+        except ValueError:
+            col = next(i for i, v in enumerate(values) if not _is_float(v))
+            raise TrackerLogError(f"{path}: line {number}: non-numeric value {values[col].strip()!r} "
+                                  f"in column {header[col]!r}") from None
+        line_numbers.append(number)
+    if len(rows) < 2:
+        raise TrackerLogError(f"{path}: need at least 2 frames, got {len(rows)}")
+    table = np.array(rows)
+    times = table[:, header.index("time")]
+    bad = np.flatnonzero(~np.isfinite(times))
+    if bad.size:
+        raise TrackerLogError(f"{path}: line {line_numbers[bad[0]]}: time is {times[bad[0]]} "
+                              f"({bad.size} rows with NaN or inf time)")
+    back = np.flatnonzero(np.diff(times) <= 0)
+    if back.size:
+        i = int(back[0]) + 1
+        raise TrackerLogError(f"{path}: line {line_numbers[i]}: time {times[i]:.9g} s does not increase "
+                              f"(previous row {times[i - 1]:.9g} s); time must strictly increase")
+    values = table[:, np.array(cols)]  # (T,K,7)
+    return values[..., :3], values[..., 3:], times
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _read_npz(path: Path) -> tuple[np.ndarray, np.ndarray, list[int], float | None, np.ndarray | None]:
+    """positions, quaternions, joints, fps (or None) and time (or None) of a .npz log."""
+    if path.stat().st_size == 0:
+        raise TrackerLogError(f"{path}: empty file")
+    try:
+        archive = np.load(path, allow_pickle=False)
+    except Exception as exc:  # zip errors, truncated files, pickles (never loaded)
+        raise TrackerLogError(f"{path}: cannot read as .npz (not a zip archive, truncated, or pickled data): "
+                              f"{type(exc).__name__}: {exc}") from None
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise TrackerLogError(f"{path}: a single .npy array, not an .npz archive of positions, quaternions, joints")
+    arrays = {}
+    with archive as f:
+        required = ["positions", "quaternions", "joints"] + ([] if "time" in f.files else ["fps"])
+        missing = [k for k in required if k not in f.files]
+        if missing:
+            raise TrackerLogError(f"{path}: missing keys {missing} (has {sorted(f.files)}); "
+                                  "a log needs positions, quaternions, joints and time or fps")
+        for key in ("positions", "quaternions", "joints", "fps", "time"):
+            if key not in f.files:
+                continue
+            try:
+                arrays[key] = f[key]
+            except ValueError as exc:
+                if "allow_pickle" in str(exc):
+                    raise TrackerLogError(f"{path}: {key!r} is an object array; logs hold numbers "
+                                          "(pickled data is never loaded)") from None
+                raise TrackerLogError(f"{path}: cannot read {key!r}: {exc}") from None
+            except Exception as exc:  # a damaged member: CRC error, truncated data
+                raise TrackerLogError(f"{path}: cannot read {key!r}: {type(exc).__name__}: {exc}") from None
+    for key, a in arrays.items():
+        if a.dtype.kind not in "iuf":
+            raise TrackerLogError(f"{path}: {key!r} must hold real numbers, got dtype {a.dtype}")
+    raw = arrays["joints"]
+    if raw.ndim != 1:
+        raise TrackerLogError(f"{path}: joints must be a 1-d array of K SMPL joint indices, got shape {raw.shape}")
+    if raw.dtype.kind == "f" and not (np.isfinite(raw).all() and (raw == np.round(raw)).all()):
+        raise TrackerLogError(f"{path}: joints must be integer SMPL indices, got {raw.tolist()}")
+    joints = [int(j) for j in raw]
+    if any(not 0 <= j < len(JOINT_NAMES) for j in joints) or len(set(joints)) != len(joints):
+        raise TrackerLogError(f"{path}: joints must be distinct SMPL indices 0-{len(JOINT_NAMES) - 1}, got {joints}")
+    fps = None
+    if "fps" in arrays:
+        if arrays["fps"].size != 1:
+            raise TrackerLogError(f"{path}: fps must be a single number, got shape {arrays['fps'].shape}")
+        fps = float(arrays["fps"].reshape(()))
+        if not (np.isfinite(fps) and fps > 0):
+            raise TrackerLogError(f"{path}: fps must be a finite rate > 0, got {fps}")
+    pos, quat = arrays["positions"], arrays["quaternions"]
+    if pos.ndim != 3 or pos.shape[1:] != (len(joints), 3) or quat.shape != (*pos.shape[:2], 4):
+        raise TrackerLogError(f"{path}: positions must be (T,K,3) and quaternions (T,K,4) for K={len(joints)} joints, "
+                              f"got {pos.shape}, {quat.shape}")
+    times = arrays.get("time")
+    if times is not None and times.ndim != 1:
+        raise TrackerLogError(f"{path}: time must be a 1-d array of seconds, got shape {times.shape}")
+    return pos, quat, joints, fps, times
+
+
+def _log_signals(path: Path, pos: np.ndarray, quat: np.ndarray, joints: list[int], fps: float | None,
+                 times: np.ndarray | None, want: tuple[int, ...], allow_missing: bool) -> TrackerSignals:
+    """Check the values read from a log and build its :class:`TrackerSignals` (``want`` trackers)."""
+    if len(pos) < 2:
+        raise TrackerLogError(f"{path}: need at least 2 frames, got {len(pos)}")
+    if times is not None:
+        times = times.astype(np.float64)
+        _check_times(times, len(pos), str(path), TrackerLogError)
+        fps = nominal_fps(times)
     absent = [JOINT_NAMES[j] for j in want if j not in joints]
     if absent:
         raise TrackerLogError(f"{path}: no tracker for {absent} (has {[JOINT_NAMES[j] for j in joints]})")
     pick = [joints.index(j) for j in want]
-    pos, quat = pos[:, pick], quat[:, pick]
-    bad = ~(np.isfinite(pos).all((-1, -2)) & np.isfinite(quat).all((-1, -2)))
-    if bad.any():
-        raise TrackerLogError(f"{path}: NaN or inf tracker values at frames {np.flatnonzero(bad)[:10].tolist()}")
-    norms = np.linalg.norm(quat, axis=-1)
-    if (norms < 1e-6).any():
-        raise TrackerLogError(f"{path}: zero-length quaternion at frame {int(np.argwhere(norms < 1e-6)[0][0])}")
-    return TrackerSignals(quaternion_to_matrix_np(quat / norms[..., None]), pos.astype(np.float64), want, fps)
+    pos, quat = pos[:, pick].astype(np.float64), quat[:, pick].astype(np.float64)
+    finite = np.isfinite(pos).all(-1) & np.isfinite(quat).all(-1)  # (T,K)
+    missing = np.isnan(pos).any(-1) | np.isnan(quat).any(-1)
+    if not allow_missing and not finite.all():
+        frames = np.flatnonzero(~finite.all(-1))
+        raise TrackerLogError(f"{path}: NaN or inf tracker values at frames {frames[:10].tolist()} "
+                              f"({frames.size} frames; allow_missing=True keeps NaN as lost trackers)")
+    if allow_missing and (~finite & ~missing).any():
+        frames = np.flatnonzero((~finite & ~missing).any(-1))
+        raise TrackerLogError(f"{path}: inf tracker values at frames {frames[:10].tolist()} (NaN marks a lost tracker)")
+    present = ~missing
+    far = present & (np.abs(np.where(present[..., None], pos, 0.0)) > MAX_POSITION).any(-1)
+    if far.any():
+        f, k = np.argwhere(far)[0]
+        raise TrackerLogError(f"{path}: {JOINT_NAMES[want[k]]} position {pos[f, k].tolist()} at frame {f} is beyond "
+                              f"{MAX_POSITION:g} m; positions are metres in the world frame")
+    with np.errstate(over="ignore", invalid="ignore"):
+        norms = np.linalg.norm(np.where(present[..., None], quat, 1.0), axis=-1)
+    for bad, what in ((present & (norms < _MIN_QUAT_NORM), "zero-length quaternion"),
+                      (present & ~(norms <= _MAX_QUAT_NORM), "quaternion of norm > 1e3")):
+        if bad.any():
+            f, k = np.argwhere(bad)[0]
+            raise TrackerLogError(f"{path}: {what} at frame {f} ({JOINT_NAMES[want[k]]}); "
+                                  "expected unit quaternions wxyz")
+    unit = np.where(present[..., None], quat / np.where(present, norms, 1.0)[..., None], [1.0, 0.0, 0.0, 0.0])
+    rot = quaternion_to_matrix_np(unit)
+    rot[missing], pos[missing] = np.nan, np.nan
+    try:
+        return TrackerSignals(rot, pos, want, fps, times=times, missing=missing if missing.any() else None)
+    except ValueError as exc:
+        raise TrackerLogError(f"{path}: {exc}") from None

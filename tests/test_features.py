@@ -1,8 +1,12 @@
+import pickle
+import re
+
 import numpy as np
 import pytest
 import torch
 
-from avatarposer.features import (FEATURE_DIM, TrackerSignals, motion_features, tracked_joints, tracker_features)
+from avatarposer.features import (FEATURE_DIM, TrackerLogError, TrackerSignals, load_tracker_log, motion_features,
+                                  nominal_fps, save_tracker_log, tracked_joints, tracker_features)
 from avatarposer.motion import Motion
 from avatarposer.rotations import axis_angle_to_matrix_np, matrix_to_rot6d_np
 from avatarposer.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
@@ -93,3 +97,262 @@ def test_tracker_logs_round_trip_and_name_their_problems(tmp_path):
         load_tracker_log(tmp_path / "cols.csv")
     with pytest.raises(TrackerLogError, match="no tracker for"):
         load_tracker_log(tmp_path / "log.npz", num_inputs=4)
+
+
+# ------------------------------------------------------------ tracker logs ---
+
+def _reach_signals(seconds=1.0, fps=60.0) -> TrackerSignals:
+    from avatarposer.synthetic import synthetic_motion
+
+    return TrackerSignals.from_motion(synthetic_motion("reach", seconds=seconds, fps=fps))
+
+
+def _irregular_times(frames, rate=90.0, jitter=0.002, seed=0, start=1234.5):
+    """Timestamps [s] at ``rate`` with +-``jitter`` noise, a 150 ms dropout and a device-clock offset."""
+    t = np.arange(frames) / rate + np.random.default_rng(seed).uniform(-jitter, jitter, frames)
+    t[frames // 2:] += 0.15
+    return start + t
+
+
+def test_tracker_signals_check_times_fps_and_missing():
+    sig = _reach_signals(0.2)
+    rot, pos = sig.rotations, sig.positions
+    t = np.arange(len(pos)) / 60.0
+    np.testing.assert_array_equal(TrackerSignals(rot, pos, sig.joints, 60.0, times=t).frame_times(), t)
+    np.testing.assert_allclose(sig.frame_times(), t, atol=1e-15)  # times=None: uniform from 0
+    for times, message in ((t[:-1], r"time must have shape \(12,\)"),
+                           (np.where(np.arange(12) == 3, np.nan, t), r"time is NaN or inf at frames \[3\]"),
+                           (np.where(np.arange(12) == 5, t[4], t), "frame 5 has 0.0666666667 s after 0.0666666667 s")):
+        with pytest.raises(ValueError, match=message):
+            TrackerSignals(rot, pos, sig.joints, 60.0, times=times)
+    for fps in (0.0, -60.0, np.nan, np.inf):
+        with pytest.raises(ValueError, match="fps must be a finite rate > 0"):
+            TrackerSignals(rot, pos, sig.joints, fps)
+    lost = np.zeros((12, 3), bool)
+    lost[4, 1] = True
+    holes = pos.copy()
+    holes[4, 1] = np.nan
+    TrackerSignals(rot, holes, sig.joints, 60.0, missing=lost)  # NaN where marked missing is fine
+    with pytest.raises(ValueError, match=r"NaN or inf tracker values at frames \[4\]"):
+        TrackerSignals(rot, holes, sig.joints, 60.0, missing=np.roll(lost, 1, 1))  # NaN where not marked
+    with pytest.raises(ValueError, match=r"missing must be a \(12, 3\) bool array"):
+        TrackerSignals(rot, holes, sig.joints, 60.0, missing=lost[:, :2])
+
+
+def test_nominal_fps_is_the_median_rate():
+    assert nominal_fps(np.arange(100) / 90.0) == 90.0
+    t = np.arange(100) / 72.0
+    t[50:] += 0.5  # one long gap does not move the nominal rate
+    assert nominal_fps(t) == 72.0
+    assert nominal_fps(_irregular_times(301)) == pytest.approx(90.0, abs=0.25)  # the median alone: 0.8 Hz off
+    assert nominal_fps(np.array([0.0, 0.011, 0.022, 0.1, 0.111])) == pytest.approx(1 / 0.011, abs=1e-3)  # gap left out
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".npz"])
+def test_irregular_log_round_trip(tmp_path, suffix):
+    sig = _reach_signals(2.0, fps=90.0)
+    sig.times = _irregular_times(len(sig.positions))
+    save_tracker_log(sig, tmp_path / f"log{suffix}")
+    back = load_tracker_log(tmp_path / f"log{suffix}")
+    np.testing.assert_allclose(back.times, sig.times, rtol=0, atol=1e-8)
+    assert back.fps == nominal_fps(sig.times) and abs(back.fps - 90.0) < 0.25
+    assert back.joints == (15, 20, 21) and back.missing is None
+    np.testing.assert_allclose(back.positions, sig.positions, atol=1e-6)
+    np.testing.assert_allclose(back.rotations, sig.rotations, atol=1e-6)
+
+
+def test_npz_with_fps_only_is_uniform(tmp_path):
+    sig = _reach_signals(0.5, fps=72.0)
+    save_tracker_log(sig, tmp_path / "log.npz")
+    with np.load(tmp_path / "log.npz") as f:
+        assert "time" not in f.files and float(f["fps"]) == 72.0
+    back = load_tracker_log(tmp_path / "log.npz")
+    assert back.times is None and back.fps == 72.0
+    np.testing.assert_allclose(back.frame_times(), np.arange(36) / 72.0)
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".npz"])
+def test_lost_trackers_kept_only_with_allow_missing(tmp_path, suffix):
+    sig = _reach_signals(0.5)
+    sig.positions = sig.positions.copy()
+    sig.positions[[7, 8], 1] = np.nan  # left wrist lost for two frames
+    sig.rotations = sig.rotations.copy()
+    sig.rotations[[7, 8], 1] = np.nan
+    lost = np.zeros((30, 3), bool)
+    lost[[7, 8], 1] = True
+    sig.missing = lost
+    path = tmp_path / f"lost{suffix}"
+    save_tracker_log(sig, path)
+    with pytest.raises(TrackerLogError, match=rf"lost{suffix}: NaN or inf tracker values at frames \[7, 8\]"):
+        load_tracker_log(path)
+    back = load_tracker_log(path, allow_missing=True)
+    np.testing.assert_array_equal(back.missing, lost)
+    assert np.isnan(back.positions[7, 1]).all() and np.isnan(back.rotations[8, 1]).all()
+    np.testing.assert_allclose(back.positions[~lost], sig.positions[~lost], atol=1e-6)
+    np.testing.assert_allclose(back.rotations[~lost], sig.rotations[~lost], atol=1e-6)
+
+
+def _csv_lines(tmp_path) -> list[str]:
+    save_tracker_log(_reach_signals(0.2), tmp_path / "good.csv")
+    return (tmp_path / "good.csv").read_text().splitlines()
+
+
+def _npz_arrays() -> dict:
+    sig = _reach_signals(0.2)
+    return {"positions": sig.positions, "quaternions": np.tile([1.0, 0.0, 0.0, 0.0], (12, 3, 1)),
+            "joints": np.array([15, 20, 21]), "fps": np.float64(60.0)}
+
+
+def _with(arrays: dict, **changes) -> dict:
+    out = {**arrays, **changes}
+    return {k: v for k, v in out.items() if v is not None}
+
+
+def _replace_cell(lines, row, col, value, count=1):
+    """``lines`` with cells ``col .. col+count-1`` of line ``row`` (0 = header) set to ``value``."""
+    cells = lines[row].split(",")
+    cells[col:col + count] = [value] * count
+    return "\n".join(lines[:row] + [",".join(cells)] + lines[row + 1:])
+
+
+CSV_CASES = {
+    "non_utf8": (lambda ls: ("\n".join(ls[:2]) + "\n").encode() + ls[2].encode().replace(b",", b",\xff", 1) + b"\n",
+                 r"not UTF-8 text: byte 0xff on line 3 \(byte offset \d+\)"),
+    "empty": (lambda ls: b"", "empty file"),
+    "blank": (lambda ls: b"\n \n", "empty file"),
+    "no_header": (lambda ls: "\n".join(ls[1:]), "the first line must be a header with a 'time' column"),
+    "duplicate_columns": (lambda ls: "\n".join([ls[0] + ",head_px"] + [r + ",0" for r in ls[1:]]),
+                          r"duplicate columns \['head_px'\] in the header"),
+    "missing_column": (lambda ls: "\n".join([ls[0].replace("left_wrist_qw", "lw_qw")] + ls[1:]),
+                       r"missing columns \['left_wrist_qw'\]"),
+    "short_row": (lambda ls: "\n".join(ls[:4] + [ls[4].rsplit(",", 1)[0]] + ls[5:]),
+                  "line 5 has 21 values, the header has 22 columns"),
+    "non_numeric": (lambda ls: _replace_cell(ls, 3, 1, "abc"), r"line 4: non-numeric value 'abc' in column 'head_px'"),
+    "one_frame": (lambda ls: "\n".join(ls[:2]), "need at least 2 frames, got 1"),
+    "header_only": (lambda ls: ls[0] + "\n", "need at least 2 frames, got 0"),
+    "time_all_nan": (lambda ls: "\n".join([ls[0]] + ["nan" + r[r.index(","):] for r in ls[1:]]),
+                     r"line 2: time is nan \(12 rows with NaN or inf time\)"),
+    "time_inf": (lambda ls: _replace_cell(ls, 6, 0, "inf"), "line 7: time is inf"),
+    "time_backwards": (lambda ls: "\n".join(ls[:5] + [ls[6], ls[5]] + ls[7:]),
+                       r"line 7: time 0.0666666667 s does not increase \(previous row 0.0833333333 s\)"),
+    "time_repeated": (lambda ls: "\n".join(ls[:6] + ls[5:]),
+                      r"line 7: time 0.0666666667 s does not increase \(previous row 0.0666666667 s\)"),
+    "far_position": (lambda ls: _replace_cell(ls, 6, 8, "1e300"),
+                     r"left_wrist position \[1e\+300, .*\] at frame 5 is beyond 1000 m"),
+    "position_km": (lambda ls: _replace_cell(ls, 2, 3, "-1500"), "head position .* at frame 1 is beyond 1000 m"),
+    "nan_position": (lambda ls: _replace_cell(ls, 10, 2, "nan"), r"NaN or inf tracker values at frames \[9\]"),
+    "zero_quaternion": (lambda ls: _replace_cell(ls, 4, 18, "0", count=4),
+                        r"zero-length quaternion at frame 3 \(right_wrist\); expected unit quaternions wxyz"),
+    "huge_quaternion": (lambda ls: _replace_cell(ls, 2, 4, "1e300"), r"quaternion of norm > 1e3 at frame 1 \(head\)"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CSV_CASES))
+def test_bad_csv_logs_raise_naming_the_file(tmp_path, case):
+    make, message = CSV_CASES[case]
+    data = make(_csv_lines(tmp_path))
+    path = tmp_path / f"{case}.csv"
+    path.write_bytes(data if isinstance(data, bytes) else data.encode())
+    with pytest.raises(TrackerLogError, match=re.escape(str(path)) + ": " + message):
+        load_tracker_log(path)
+
+
+class _Trap:
+    """Unpickling this creates ``path``: a test that it never happens."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+NPZ_CASES = {
+    "joints_0d": (lambda a: _with(a, joints=np.array(15)),
+                  r"joints must be a 1-d array of K SMPL joint indices, got shape \(\)"),
+    "joints_fractional": (lambda a: _with(a, joints=np.array([15.5, 20.0, 21.0])),
+                          r"joints must be integer SMPL indices, got \[15.5, 20.0, 21.0\]"),
+    "joints_text": (lambda a: _with(a, joints=np.array(["head", "left_wrist", "right_wrist"])),
+                    "'joints' must hold real numbers, got dtype <U"),
+    "joints_out_of_range": (lambda a: _with(a, joints=np.array([15, 20, 22])),
+                            r"joints must be distinct SMPL indices 0-21, got \[15, 20, 22\]"),
+    "joints_repeated": (lambda a: _with(a, joints=np.array([15, 20, 20])), "joints must be distinct SMPL indices"),
+    "fps_zero": (lambda a: _with(a, fps=np.float64(0.0)), "fps must be a finite rate > 0, got 0.0"),
+    "fps_negative": (lambda a: _with(a, fps=np.float64(-90.0)), "fps must be a finite rate > 0, got -90.0"),
+    "fps_nan": (lambda a: _with(a, fps=np.float64(np.nan)), "fps must be a finite rate > 0, got nan"),
+    "fps_inf": (lambda a: _with(a, fps=np.float64(np.inf)), "fps must be a finite rate > 0, got inf"),
+    "fps_array": (lambda a: _with(a, fps=np.array([60.0, 90.0])), r"fps must be a single number, got shape \(2,\)"),
+    "no_fps_or_time": (lambda a: _with(a, fps=None), r"missing keys \['fps'\]"),
+    "no_positions": (lambda a: _with(a, positions=None), r"missing keys \['positions'\]"),
+    "zero_frames": (lambda a: _with(a, positions=np.zeros((0, 3, 3)), quaternions=np.zeros((0, 3, 4))),
+                    "need at least 2 frames, got 0"),
+    "one_frame": (lambda a: _with(a, positions=a["positions"][:1], quaternions=a["quaternions"][:1]),
+                  "need at least 2 frames, got 1"),
+    "positions_2d": (lambda a: _with(a, positions=a["positions"][..., :2]), r"positions must be \(T,K,3\)"),
+    "quaternions_short": (lambda a: _with(a, quaternions=a["quaternions"][:-1]),
+                          r"positions must be \(T,K,3\) and quaternions \(T,K,4\) for K=3 joints, "
+                          r"got \(12, 3, 3\), \(11, 3, 4\)"),
+    "positions_object": (lambda a: _with(a, positions=np.array([None, 1.0], dtype=object)),
+                         r"'positions' is an object array; logs hold numbers \(pickled data is never loaded\)"),
+    "positions_complex": (lambda a: _with(a, positions=a["positions"] + 0j), "'positions' must hold real numbers"),
+    "time_nan": (lambda a: _with(a, time=np.where(np.arange(12) == 4, np.nan, np.arange(12) / 90)),
+                 r"time is NaN or inf at frames \[4\]"),
+    "time_backwards": (lambda a: _with(a, time=np.array([0, 1, 2, 3, 2.5, 5, 6, 7, 8, 9, 10, 11]) / 90),
+                       "time must strictly increase; frame 4 has"),
+    "time_short": (lambda a: _with(a, time=np.arange(11) / 90), r"time must have shape \(12,\)"),
+    "time_2d": (lambda a: _with(a, time=np.arange(12).reshape(3, 4) / 90), r"time must be a 1-d array of seconds"),
+    "far_position": (lambda a: _with(a, positions=np.where(np.arange(12)[:, None, None] == 7, 1e300, a["positions"])),
+                     "head position .* at frame 7 is beyond 1000 m"),
+    "inf_position": (lambda a: _with(a, positions=np.where(np.arange(12)[:, None, None] == 2, np.inf, a["positions"])),
+                     r"NaN or inf tracker values at frames \[2\]"),
+    "pelvis_missing_for_4": (lambda a: a, r"no tracker for \['pelvis'\]"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(NPZ_CASES))
+def test_bad_npz_logs_raise_naming_the_file(tmp_path, case):
+    make, message = NPZ_CASES[case]
+    path = tmp_path / f"{case}.npz"
+    np.savez(path, **make(_npz_arrays()))
+    with pytest.raises(TrackerLogError, match=re.escape(str(path)) + ": " + message):
+        load_tracker_log(path, num_inputs=4 if case == "pelvis_missing_for_4" else 3)
+
+
+def test_unreadable_npz_files_raise_and_never_unpickle(tmp_path):
+    np.savez(tmp_path / "good.npz", **_npz_arrays())
+    data = (tmp_path / "good.npz").read_bytes()
+    trap = tmp_path / "unpickled.txt"
+    cases = {
+        "truncated.npz": (data[: len(data) // 2],
+                          r"cannot read as \.npz \(not a zip archive, truncated, or pickled data\): BadZipFile"),
+        "text.npz": (b"time,head_px\n0,1\n", "cannot read as .npz"),
+        "empty.npz": (b"", "empty file"),
+        "pickle.npz": (pickle.dumps(_Trap(trap)),
+                       r"cannot read as .npz .*ValueError: This file contains pickled \(object\) data"),
+    }
+    for name, (content, message) in cases.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(TrackerLogError, match=re.escape(str(tmp_path / name)) + ": " + message):
+            load_tracker_log(tmp_path / name)
+    np.save(tmp_path / "array.npy", np.zeros((3, 3)))
+    (tmp_path / "array.npy").rename(tmp_path / "array.npz")
+    with pytest.raises(TrackerLogError, match="array.npz: a single .npy array, not an .npz archive"):
+        load_tracker_log(tmp_path / "array.npz")
+    # an object array inside an archive holding a pickled trap: refused, never loaded
+    np.savez(tmp_path / "objects.npz", **_with(_npz_arrays(), quaternions=np.array([_Trap(trap)], dtype=object)))
+    with pytest.raises(TrackerLogError, match="objects.npz: 'quaternions' is an object array"):
+        load_tracker_log(tmp_path / "objects.npz")
+    assert not trap.exists()
+    with pytest.raises(TrackerLogError, match="nowhere.csv: no such tracker log"):
+        load_tracker_log(tmp_path / "nowhere.csv")
+    (tmp_path / "log.txt").write_text("time\n")
+    with pytest.raises(TrackerLogError, match=r"log.txt: tracker logs must end in \.npz or \.csv"):
+        load_tracker_log(tmp_path / "log.txt")
+
+
+def test_inf_is_an_error_even_with_allow_missing(tmp_path):
+    np.savez(tmp_path / "inf.npz", **_with(_npz_arrays(), time=np.arange(12) / 90.0,
+                                           quaternions=np.where(np.arange(12)[:, None, None] == 3, np.inf,
+                                                                np.tile([1.0, 0, 0, 0], (12, 3, 1)))))
+    with pytest.raises(TrackerLogError, match=r"inf.npz: inf tracker values at frames \[3\] \(NaN marks a lost"):
+        load_tracker_log(tmp_path / "inf.npz", allow_missing=True)
