@@ -1,15 +1,19 @@
 """``avatarposer demo``: headset + two controllers in, full-body avatar out, checked in MuJoCo.
 
-The main job end to end, on a fresh machine with no data:
+The main job end to end, on a fresh machine with no data, as a headset user sees it:
 
 1. ground truth: a real held-out mocap clip from ``../shared`` when it is there,
    else a synthetic clip (or ``--input`` a BVH, a motion ``.npz``, or a tracker
    log ``.csv``/``.npz`` from a headset, which has no ground truth);
-2. tracker signals: the head and wrist poses a headset and controllers report,
-   written to ``OUT/trackers.csv``;
-3. the shipped model (``--checkpoint default``) predicts the full body causally,
-   with fast IK on the arms -> ``OUT/prediction.npz`` and ``OUT/prediction.bvh``;
-4. accuracy against the ground truth (MPJPE, MPJVE, jitter, hand error, ...);
+2. tracker log: the head and wrist poses a headset and controllers report, at the
+   headset's rate (``--rate``, default 90 Hz), written to ``OUT/trackers.csv``;
+3. that log alone is read back -- no skeleton, no size: the user is calibrated from
+   its first seconds (floor, height, body scale; or ``--calibration me.json``), the
+   log is resampled to the model's 60 Hz, the shipped model predicts the full body
+   causally with fast IK, and the prediction comes back at the log's timestamps
+   -> ``OUT/prediction.npz`` (and ``prediction.bvh``, ``calibration.json``);
+4. accuracy against the ground truth (MPJPE, MPJVE, jitter, hand error, ...), beside
+   what the performer's true skeleton at 60 Hz gives (``--no-reference`` skips it);
 5. physical plausibility of prediction and ground truth in MuJoCo (foot skating,
    penetration, floating, self-contacts, residual root force);
 6. a headless video with the ground-truth ghost and tracker markers
@@ -20,6 +24,7 @@ The main job end to end, on a fresh machine with no data:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -41,6 +46,11 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=8.0, help="synthetic clip length [s] (default 8)")
     parser.add_argument("--checkpoint", default="default", help="model checkpoint, or 'default' for the shipped one")
     parser.add_argument("--ik", choices=("fast", "adam", "none"), default="fast", help="arm IK (default fast)")
+    parser.add_argument("--rate", type=float, default=90.0, help="rate [Hz] of the headset log made from a ground "
+                        "truth (default 90, as Quest and SteamVR headsets)")
+    parser.add_argument("--calibration", type=Path, help="the user's calibration (avatarposer calibrate); default: "
+                        "measured from the log's first seconds")
+    parser.add_argument("--no-reference", action="store_true", help="skip the true-skeleton 60 Hz reference row")
     parser.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out)")
     parser.add_argument("--no-video", action="store_true", help="skip the MP4 and contact sheet")
 
@@ -66,8 +76,17 @@ def find_demo_clip(out_dir: Path) -> Path | None:
     return None
 
 
-def _ground_truth_and_signals(args) -> tuple[Motion | None, TrackerSignals]:
-    """Ground truth (None for a tracker log) and 60 fps tracker signals."""
+def _is_tracker_log(path: Path) -> bool:
+    """True for an ``.npz`` with tracker-log keys; unreadable files go on to the motion reader's typed error."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return "quaternions" in f.files
+    except Exception:  # noqa: BLE001 -- zip and format errors: Motion.load names the problem
+        return False
+
+
+def _ground_truth(args) -> Motion | None:
+    """The ground-truth motion at 60 fps, or None when ``--input`` is a tracker log."""
     path = args.input
     if path is None and not args.synthetic:
         path = find_demo_clip(args.out)
@@ -77,28 +96,38 @@ def _ground_truth_and_signals(args) -> tuple[Motion | None, TrackerSignals]:
     if path is None:
         from .synthetic import synthetic_motion
 
-        gt = synthetic_motion(args.synthetic, seconds=args.seconds, fps=DEFAULT_FPS, seed=0)
-    elif path.suffix.lower() == ".bvh":
+        return synthetic_motion(args.synthetic, seconds=args.seconds, fps=DEFAULT_FPS, seed=0)
+    suffix = path.suffix.lower()
+    if suffix == ".bvh":
         from .retarget import retarget_bvh
 
-        gt = retarget_bvh(path, fps=DEFAULT_FPS)
-    elif path.suffix.lower() == ".csv":
-        return None, load_tracker_log(path)
-    elif path.suffix.lower() == ".npz":
-        with np.load(path) as f:
-            is_log = "quaternions" in f.files
-        if is_log:
-            return None, load_tracker_log(path)
-        gt = Motion.load(path).resample(DEFAULT_FPS)
-    else:
-        raise ValueError(f"{path}: --input must be a .bvh, a motion .npz, or a tracker log .csv/.npz")
-    return gt, TrackerSignals.from_motion(gt)
+        return retarget_bvh(path, fps=DEFAULT_FPS)
+    if suffix == ".csv":
+        return None
+    if suffix == ".npz":
+        if _is_tracker_log(path):
+            return None
+        return Motion.load(path).resample(DEFAULT_FPS)
+    raise ValueError(f"{path}: --input must be a .bvh, a motion .npz, or a tracker log .csv/.npz")
+
+
+def headset_log(motion: Motion, rate: float) -> TrackerSignals:
+    """The head and wrist poses of ``motion`` as a headset at ``rate`` [Hz] would log them (with timestamps)."""
+    from .resample import motion_at_times
+
+    times = np.arange(0.0, motion.duration - 1.0 / motion.fps + 1e-9, 1.0 / rate)
+    signals = TrackerSignals.from_motion(motion_at_times(motion, times))
+    return dataclasses.replace(signals, times=times, fps=rate)
 
 
 def run_command(args: argparse.Namespace) -> int:
     import torch
 
+    from .calibration import Calibration
+    from .metrics import markdown_table, sequence_metrics
     from .model import load_checkpoint
+    from .pipeline import predict_from_trackers
+    from .resample import motion_at_times
 
     torch.set_num_threads(1)
     import sim_eval.render  # noqa: F401  (picks the headless GL backend before anything imports mujoco)
@@ -107,43 +136,57 @@ def run_command(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     summary: dict = {}
 
-    gt, signals = _ground_truth_and_signals(args)
-    if abs(signals.fps - DEFAULT_FPS) > 1e-3:
-        raise ValueError(f"tracker signals are at {signals.fps:g} fps; the model needs {DEFAULT_FPS:g} fps")
-    signals.fps = DEFAULT_FPS
-    save_tracker_log(signals, out / "trackers.csv")
-    rest = gt.rest_joints if gt is not None else None
-    if rest is None:
-        from .skeleton import Skeleton
-
-        rest = Skeleton.neutral().rest_joints
-    source = f"synthetic {args.synthetic}, {args.seconds:g} s" if args.synthetic else str(args.input or DEMO_CLIP)
-    print(f"input: {source}: {len(signals.positions)} frames at {DEFAULT_FPS:g} fps, trackers -> {out / 'trackers.csv'}")
+    gt = _ground_truth(args)
+    if gt is None:
+        signals = load_tracker_log(args.input)
+        source = str(args.input)
+    else:
+        signals = headset_log(gt, args.rate)
+        save_tracker_log(signals, out / "trackers.csv")
+        source = f"synthetic {args.synthetic}, {args.seconds:g} s" if args.synthetic else str(args.input or DEMO_CLIP)
+        signals = load_tracker_log(out / "trackers.csv")  # what a user has: the log alone
+    print(f"input: {source}: {len(signals.positions)} tracker frames at {signals.fps:g} Hz"
+          + (f" -> {out / 'trackers.csv'}" if gt is not None else ""))
 
     predictor = load_checkpoint(args.checkpoint)
+    calibration = Calibration.load(args.calibration) if args.calibration else None
     start = time.perf_counter()
-    pred = predictor.predict_motion(signals, rest, ik=args.ik)
-    ms = 1000 * (time.perf_counter() - start) / pred.num_frames
+    result = predict_from_trackers(predictor, signals, calibration, ik=args.ik)
+    ms = 1000 * (time.perf_counter() - start) / result.motion_60hz.num_frames
+    cal = result.calibration
+    cal.save(out / "calibration.json")
+    pred = result.motion
     pred.save(out / "prediction.npz")
     from .retarget import export_bvh
 
     export_bvh(pred, out / "prediction.bvh")
-    summary["input"] = source
+    summary["input"] = {"source": source, "frames": len(signals.positions), "rate_hz": signals.fps,
+                        "gap_frames_60hz": int(result.gap.sum())}
+    summary["calibration"] = {"source": "given" if args.calibration else "measured from the log",
+                              "floor_z": cal.floor_z, "head_height": cal.head_height, "height": cal.height,
+                              "arm_span": cal.arm_span, "body_scale": cal.body_scale}
     summary["model"] = {"checkpoint": args.checkpoint, "name": predictor.name, "ik": args.ik, "ms_per_frame": ms}
-    print(f"prediction: {predictor.name} + {args.ik} IK, {ms:.2f} ms/frame -> {out / 'prediction.npz'}, prediction.bvh")
+    print(f"calibration ({summary['calibration']['source']}): floor z {cal.floor_z:+.3f} m, head joint "
+          f"{cal.head_height:.3f} m above it, height ~{cal.height:.2f} m, body scale {cal.body_scale:.3f}"
+          + (f", arm span {cal.arm_span:.2f} m" if cal.arm_span else "") + f" -> {out / 'calibration.json'}")
+    print(f"prediction: {predictor.name} + {args.ik} IK at 60 Hz, {ms:.2f} ms/frame, back at the log's "
+          f"{signals.fps:g} Hz timestamps -> {out / 'prediction.npz'}, prediction.bvh")
 
+    gt_at_log = None
     if gt is not None:
-        from .metrics import markdown_table, sequence_metrics
-
-        accuracy = sequence_metrics(pred, gt)
-        summary["accuracy"] = accuracy
-        print("\naccuracy against the ground truth:\n" + markdown_table({"prediction": accuracy}))
+        gt_at_log = motion_at_times(gt, result.times)
+        rows = {"tracker log alone (calibrated)": sequence_metrics(pred, gt_at_log)}
+        if not args.no_reference:
+            true_skeleton = predictor.predict_motion(TrackerSignals.from_motion(gt), gt.rest_joints, ik=args.ik)
+            rows["true skeleton, 60 Hz (reference)"] = sequence_metrics(true_skeleton, gt)
+        summary["accuracy"] = rows
+        print("\naccuracy against the ground truth:\n" + markdown_table(rows))
 
     from sim_eval.metrics import plausibility_metrics
 
     rows = {"prediction": plausibility_metrics(pred)}
-    if gt is not None:
-        rows["ground truth"] = plausibility_metrics(gt)
+    if gt_at_log is not None:
+        rows["ground truth"] = plausibility_metrics(gt_at_log)
     summary["plausibility"] = rows
     keys = list(rows["prediction"])
     print("\nphysical plausibility (MuJoCo):")
@@ -160,7 +203,7 @@ def run_command(args: argparse.Namespace) -> int:
     if not args.no_video:
         from sim_eval.render import render_motion
 
-        result = render_motion(pred, out / "demo.mp4", reference=gt, contact_sheet_path=out / "demo.png")
+        result = render_motion(pred, out / "demo.mp4", reference=gt_at_log, contact_sheet_path=out / "demo.png")
         summary["video"] = {"path": str(result.video), "frames": result.num_frames, "render_fps": result.render_fps}
         print(f"video -> {result.video} ({result.num_frames} frames, rendered at {result.render_fps:.0f} frames/s), "
               f"contact sheet -> {result.contact_sheet}")

@@ -206,3 +206,39 @@ def synthetic_motion(kind: str, seconds: float = 4.0, fps: float = 60.0, seed: i
     poses[:, 0] = root.as_rotvec()
     trans = _place_on_floor(poses, skeleton.rest_joints, gait=kind in ("walk", "turn"))
     return Motion(poses, trans, skeleton.rest_joints.copy(), fps, f"synthetic:{kind}:seed={seed}")
+
+
+# Segments of the SMPL-22 tree, by the joint at the end of each bone (its offset from the parent).
+LEG_BONES: tuple[int, ...] = (4, 5, 7, 8, 10, 11)  # hip->knee, knee->ankle, ankle->toe, both sides
+ARM_BONES: tuple[int, ...] = (16, 17, 18, 19, 20, 21)  # collar->shoulder, shoulder->elbow, elbow->wrist
+
+
+def reproportion_motion(motion: Motion, scale: float, legs: float = 1.0, arms: float = 1.0) -> Motion:
+    """The same local rotations on another body: a performer of other size and proportions.
+
+    Every bone is scaled by ``scale``; the leg bones (``LEG_BONES``) by ``scale * legs``, the
+    arm bones (``ARM_BONES``) by ``scale * arms``. The pelvis path is scaled by the leg factor
+    about the floor (z = 0), so the feet stay on the floor and strides lengthen with the legs.
+
+    Args:
+        motion: the source motion (any skeleton).
+        scale, legs, arms: positive factors.
+
+    Returns:
+        A :class:`Motion` with new ``rest_joints`` and ``trans``, the same ``poses``.
+    """
+    if min(scale, legs, arms) <= 0:
+        raise ValueError(f"scale factors must be positive, got scale={scale}, legs={legs}, arms={arms}")
+    skeleton = motion.skeleton
+    factor = np.full(NUM_JOINTS, float(scale))
+    factor[list(LEG_BONES)] *= legs
+    factor[list(ARM_BONES)] *= arms
+    offsets = skeleton.offsets * factor[:, None]
+    rest = np.zeros_like(offsets)
+    rest[0] = skeleton.rest_joints[0] * scale
+    for j in range(1, NUM_JOINTS):
+        rest[j] = rest[skeleton.parents[j]] + offsets[j]
+    # Pelvis height above the feet grows with the leg bones (and the hip offsets with the body).
+    pelvis = motion.trans + motion.rest_joints[0]
+    trans = pelvis * (scale * legs) - rest[0]
+    return Motion(motion.poses.copy(), trans, rest, motion.fps, f"{motion.source} (x{scale:g}, legs x{legs:g}, arms x{arms:g})")

@@ -16,17 +16,28 @@ torch.set_num_threads(1)
 def test_demo_on_a_synthetic_clip_writes_every_output(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--synthetic", "walk", "--seconds", "2", "--no-video", "--out", str(out)]) == 0
-    for name in ("trackers.csv", "prediction.npz", "prediction.bvh", "targets.npz", "humanoid.xml", "summary.json"):
+    for name in ("trackers.csv", "calibration.json", "prediction.npz", "prediction.bvh", "targets.npz",
+                 "humanoid.xml", "summary.json"):
         assert (out / name).is_file(), name
     summary = json.loads((out / "summary.json").read_text())
     assert summary["model"]["name"] == "default"
-    assert summary["accuracy"]["hand_pe"] < 0.5  # fast IK puts the hands on the controllers
-    assert 0 < summary["accuracy"]["mpjpe"] < 20
+    accuracy = summary["accuracy"]["tracker log alone (calibrated)"]
+    assert accuracy["hand_pe"] < 0.5  # fast IK puts the hands on the controllers
+    assert 0 < accuracy["mpjpe"] < 20
+    assert summary["input"]["rate_hz"] == 90
     pred = Motion.load(out / "prediction.npz")
     trackers = load_tracker_log(out / "trackers.csv")
-    assert pred.num_frames == len(trackers.positions) == 120
+    assert pred.num_frames == len(trackers.positions) == 179  # back at the 90 Hz log's timestamps
     head = pred.forward_kinematics()[0][:, 15]
     np.testing.assert_allclose(head, trackers.positions[:, 0], atol=1e-4)  # the root follows the headset
+    # Calibrated from the log alone: the neutral walker's size, not the training body's.
+    from avatarposer.calibration import Calibration
+    from avatarposer.skeleton import NEUTRAL_REST_JOINTS
+
+    cal = Calibration.load(out / "calibration.json")
+    neutral_span = NEUTRAL_REST_JOINTS[15, 1] - NEUTRAL_REST_JOINTS[[10, 11], 1].min()
+    calibrated_span = cal.rest_joints[15, 1] - cal.rest_joints[[10, 11], 1].min()
+    assert abs(calibrated_span - neutral_span) < 0.04
 
 
 def test_demo_reports_a_missing_tracker_log(tmp_path, capsys):

@@ -1,0 +1,880 @@
+"""Per-user calibration: floor, standing height, body scale, arm span and device offsets.
+
+A tracker capture (``TrackerSignals``: world poses of the SMPL head joint 15 and
+the wrist joints 20, 21; z-up, metres) is measured, and a *template* skeleton
+(the body the network was trained on) is scaled to the user:
+
+* **standing window** -- the stillest window of ``window_seconds`` with the head
+  upright (head speed, wrist speed and head tilt under ``MAX_HEAD_SPEED``,
+  ``MAX_WRIST_SPEED``, ``MAX_HEAD_TILT_DEG``). A capture without one is rejected
+  with :class:`CalibrationError`, whose message gives those residuals; or, with
+  ``require_still=False``, its standing head is estimated from its upright head
+  (``UPRIGHT_HEAD_RATIO``), for logs that start in motion.
+* **floor** -- a controller lying on the floor (a wrist tracker that rests,
+  still, near its lowest point and more than ``FLOOR_MIN_DROP`` below the
+  standing head); else the ``floor_z`` given; else derived from a given
+  ``height``; else 0 (OpenXR stage space has its floor at 0).
+* **head height** -- the standing head joint height above the floor, or
+  ``HEAD_JOINT_FRACTION * height`` when the user's height (stature) is given.
+* **skeleton** -- :func:`scale_skeleton`: the template scaled uniformly so that
+  standing, its head joint is at the user's head height (people stand
+  ``STANDING_HEAD_RATIO`` lower than the T-pose rest), then the arm chains
+  scaled to the arm span measured in a T- or A-pose, when the capture holds one.
+* **body scale** -- user rest head height / template rest head height, the
+  factor by which the network's inputs are divided so it sees its training body.
+
+Heights are measured to the *sole*: ``sole_clearance`` below the lowest foot
+joint of the rest skeleton (SMPL's toe joint sits above the sole of the foot).
+
+:func:`calibrate_offsets` estimates the device-to-joint offset rotations
+(``avatarposer.devices.DeviceOffsets``) from a T-pose capture of device poses.
+
+A :class:`Calibration` is saved as JSON (``Calibration.save`` / ``load``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Iterable
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .atomic import write_text
+from .rotations import geodesic_angle_np
+from .skeleton import BODY_TO_WORLD, FOOT_JOINTS, HEAD, LEFT_WRIST, NEUTRAL_REST_JOINTS, NUM_JOINTS, RIGHT_WRIST
+
+if TYPE_CHECKING:  # devices.py imports nothing from here; imported lazily so this module loads on its own
+    from .devices import DeviceOffsets
+    from .features import TrackerSignals
+    from .motion import Motion
+
+__all__ = [
+    "Calibration", "CalibrationError", "calibrate", "calibrate_offsets", "measure_head_ratios",
+    "rest_head_height", "scale_skeleton", "sole_clearance",
+    "STANDING_HEAD_RATIO", "HEAD_JOINT_FRACTION", "SOLE_BELOW_TOE", "MAX_HEAD_SPEED", "MAX_WRIST_SPEED",
+    "MAX_HEAD_TILT_DEG", "UPRIGHT_HEAD_RATIO",
+]
+
+# ------------------------------------------------------------- constants ---
+# Sole of the foot below the lowest foot joint [m] for the neutral skeleton, scaled by the
+# head-to-toe joint span for others: the MuJoCo humanoid's foot boxes (mjcf/humanoid.py,
+# ``_FOOT["sole_below_toe"]``) put the sole 3 cm under SMPL's toe joint.
+SOLE_BELOW_TOE = 0.03
+
+# Standing head joint height / T-pose rest head joint height, both above the sole.
+# Measured with ``measure_head_ratios`` on all 2612 training clips of the built
+# 60 fps Bandai Namco set (/tmp/data60/train.txt; one skeleton; 12 s of CPU): per clip,
+# the floor is its lowest foot joint over the clip minus ``sole_clearance`` (the clips
+# hover ~1.2 cm), and the median ratio is taken over the frames where the body stands
+# still and upright (head < 5 cm/s, wrists < 15 cm/s, pelvis-to-neck within 10 deg of
+# vertical, every foot joint within 3 cm of its standing-flat height, pelvis above 85 %
+# of its rest height); 1270 clips had >= 10 such frames. Median over those clips 0.9820
+# (10th-90th percentile 0.961-0.992; by style: "normal" 0.991, "elderly" 0.961):
+# neck flexion, a slight knee bend and a slouch.
+STANDING_HEAD_RATIO = 0.982
+
+# A capture that never stands still (``calibrate(require_still=False)``): the head height's
+# UPRIGHT_PERCENTILE-th percentile over the frames with the head upright (tilt at most
+# MAX_HEAD_TILT_DEG), / rest head height. Measured with ``measure_head_ratios`` on the same
+# 2612 clips: median 0.9880 (10th-90th percentile 0.970-0.996); by activity
+# 0.983 (walk-turn) to 0.993 (run), by style 0.966 (elderly) to 0.993 (youthful).
+UPRIGHT_PERCENTILE = 90
+UPRIGHT_HEAD_RATIO = 0.988
+
+# Head joint height above the floor / stature, standing. SMPL's head joint (the skull's
+# pivot on the neck) sits near chin height, 0.870 H in Drillis & Contini's segment
+# proportions (Winter, Biomechanics and Motor Control of Human Movement, Fig. 4.1); placing
+# the neutral skeleton's hip, knee and shoulder joints at their fractions there (0.50, 0.285,
+# 0.80 H) gives it a stature of 1.69-1.75 m and a head joint at 0.87-0.90 H. Converts a
+# user's height (``calibrate(height=...)``, ``--height``) into a head height, and back.
+HEAD_JOINT_FRACTION = 0.88
+
+# Standing window (speeds over SPEED_STRIDE, so tracker noise does not read as motion).
+SPEED_STRIDE = 0.1  # [s] positions this far apart give a speed; 1 mm of jitter reads as 1.4 cm/s
+MAX_HEAD_SPEED = 0.05  # [m/s] mean head speed; standing sway is 1-2 cm/s, slow walking 50+ cm/s
+MAX_WRIST_SPEED = 0.25  # [m/s] mean speed of the faster wrist: hands may drift, not gesture
+# The head joint's up axis (body +y) from vertical. Still, upright standing frames of the
+# data set above have a median 19 deg and a 95th percentile 38 deg (the mocap head frame
+# is not the eyes' frame); lying down or bending over reads 60-90 deg.
+MAX_HEAD_TILT_DEG = 45.0
+HEAD_HEIGHT_RANGE = (0.9, 2.4)  # [m] standing head joint heights accepted (a sitting user reads lower)
+
+# A controller lying on the floor.
+FLOOR_MAX_SPEED = 0.01  # [m/s] a resting controller moves by tracking noise only
+FLOOR_MAX_ANGULAR_SPEED_DEG = 5.0  # [deg/s]
+FLOOR_MIN_SECONDS = 0.5  # [s] it rests at least this long
+FLOOR_MIN_DROP = 1.1  # [m] below the standing head joint: a hanging wrist is 0.6-0.9 m below it
+FLOOR_NEAR_MINIMUM = 0.05  # [m] within this of that wrist's lowest point in the capture
+# Height [m] of the controller's grip pose origin (the centre of the handle, OpenXR's grip
+# pose) above the floor when the controller lies there: handles are 4-6 cm thick (Quest,
+# Index, Vive), so about 3.5 cm, +-1.5 cm with the controller's shape and how it lies.
+GRIP_HEIGHT_ON_FLOOR = 0.035
+
+# Arm span from a T-pose (arms level) or an A-pose (arms lowered, straight).
+ARM_MAX_WRIST_SPEED = 0.1  # [m/s] both wrists held still
+TPOSE_MAX_ELEVATION_DEG = 15.0  # arms within this of level: a T-pose, span = wrist-to-wrist distance
+APOSE_MIN_ELEVATION_DEG = -60.0  # arms lowered at most this far (below horizontal)
+ARM_MAX_FORWARD_DEG = 30.0  # the arm's horizontal direction within this of the body's side axis
+ARM_MIN_EXTENSION = 0.85  # shoulder-to-wrist distance / the uniformly scaled skeleton's: a straight arm
+ARM_MAX_ASYMMETRY_DEG = 15.0  # left and right arm elevations within this of each other
+ARM_SCALE_RANGE = (0.6, 1.6)  # arm chains scaled by a factor in this range, else the span is implausible
+
+# T-pose of device poses (calibrate_offsets).
+OFFSETS_MAX_LEVEL_DEG = 15.0  # the line between the grips within this of horizontal
+OFFSETS_MIN_GRIP_SPAN = 0.9  # [m] grips at least this far apart (arms out)
+
+FLOOR_SOURCES = ("controller", "given", "height", "default")
+HEAD_SOURCES = ("standing", "moving", "height")
+CALIBRATION_FORMAT, CALIBRATION_VERSION = "avatarposer-calibration", 1
+_KEYS = ("format", "version", "floor_z", "head_height", "height", "arm_span", "body_scale", "rest_joints",
+         "offsets", "residuals", "source", "floor_source", "head_source")
+_ARMS = ((13, 16, 18, LEFT_WRIST), (14, 17, 19, RIGHT_WRIST))  # collar, shoulder, elbow, wrist per side
+
+
+class CalibrationError(ValueError):
+    """A capture that cannot be calibrated, or a bad calibration file; the message says which and why."""
+
+
+# ------------------------------------------------------------- skeleton ---
+
+def _check_rest(rest_joints, what: str = "template_rest") -> np.ndarray:
+    rest = np.asarray(rest_joints, dtype=np.float64)
+    if rest.shape != (NUM_JOINTS, 3) or not np.isfinite(rest).all():
+        raise CalibrationError(f"{what} must be a finite (22, 3) array of rest joints [m], got shape {rest.shape}")
+    return rest
+
+
+def _toe_span(rest: np.ndarray) -> float:
+    """Head joint to lowest foot joint [m] (the MuJoCo humanoid's size measure)."""
+    return float(rest[HEAD, 1] - rest[list(FOOT_JOINTS), 1].min())
+
+
+def sole_clearance(rest_joints: np.ndarray) -> float:
+    """[m] the sole of the foot below the lowest foot joint of (22,3) rest joints: ``SOLE_BELOW_TOE`` scaled by size."""
+    rest = _check_rest(rest_joints, "rest_joints")
+    return SOLE_BELOW_TOE * _toe_span(rest) / _toe_span(NEUTRAL_REST_JOINTS)
+
+
+def rest_head_height(rest_joints: np.ndarray) -> float:
+    """[m] head joint above the sole in the rest (T-)pose of (22,3) rest joints (body frame, y up)."""
+    rest = _check_rest(rest_joints, "rest_joints")
+    return _toe_span(rest) + sole_clearance(rest)
+
+
+def _arm_scale(rest: np.ndarray, arm_span: float) -> float:
+    """Factor for both collar->wrist chains that makes the rest wrist-to-wrist distance ``arm_span``."""
+    (cl, *_, wl), (cr, *_, wr) = _ARMS
+    c = rest[cl] - rest[cr]
+    d = (rest[wl] - rest[cl]) - (rest[wr] - rest[cr])
+    # |c + a d| = arm_span, the positive root of a quadratic in a.
+    qa, qb, qc = d @ d, 2 * c @ d, c @ c - arm_span ** 2
+    disc = qb * qb - 4 * qa * qc
+    return (-qb + math.sqrt(disc)) / (2 * qa) if disc >= 0 else -1.0
+
+
+def scale_skeleton(template_rest: np.ndarray, head_height: float, arm_span: float | None = None) -> np.ndarray:
+    """The template skeleton scaled to a user.
+
+    Args:
+        template_rest: (22,3) [m] template rest joints, SMPL body frame (y up).
+        head_height: [m] the user's *standing* head joint height above the floor
+            (``Calibration.head_height``). The skeleton is scaled uniformly (about
+            the body-frame origin) so its rest head height above the sole
+            (:func:`rest_head_height`) is ``head_height / STANDING_HEAD_RATIO``.
+        arm_span: [m] wrist-to-wrist distance in a T-pose, or None. When given, the
+            collar->shoulder->elbow->wrist bones of both arms are scaled by one
+            factor so the rest wrists are ``arm_span`` apart; the rest keeps the
+            template's proportions.
+
+    Returns:
+        (22,3) [m] the user's rest joints.
+    """
+    rest = _check_rest(template_rest)
+    if not (np.isfinite(head_height) and head_height > 0):
+        raise CalibrationError(f"head_height must be a positive number of metres, got {head_height}")
+    scaled = rest * (head_height / STANDING_HEAD_RATIO / rest_head_height(rest))
+    if arm_span is None:
+        return scaled
+    if not (np.isfinite(arm_span) and arm_span > 0):
+        raise CalibrationError(f"arm_span must be a positive number of metres or None, got {arm_span}")
+    a = _arm_scale(scaled, arm_span)
+    if not ARM_SCALE_RANGE[0] <= a <= ARM_SCALE_RANGE[1]:
+        uniform = np.linalg.norm(scaled[LEFT_WRIST] - scaled[RIGHT_WRIST])
+        raise CalibrationError(
+            f"arm span {arm_span:.3f} m is implausible for a head height of {head_height:.3f} m (the scaled skeleton's "
+            f"span is {uniform:.3f} m; arms would be scaled by {a:.2f}, allowed {ARM_SCALE_RANGE[0]}-{ARM_SCALE_RANGE[1]})")
+    return scale_arms(scaled, a)
+
+
+def scale_arms(rest_joints: np.ndarray, factor: float) -> np.ndarray:
+    """(22,3) rest joints with both collar->shoulder->elbow->wrist chains scaled by ``factor``."""
+    rest = _check_rest(rest_joints, "rest_joints")
+    out = rest.copy()
+    for collar, *chain in _ARMS:
+        for parent, joint in zip((collar, *chain[:-1]), chain):
+            out[joint] = out[parent] + factor * (rest[joint] - rest[parent])
+    return out
+
+
+REACH_PERCENTILE = 99  # arms must reach the controllers on all but the farthest 1 % of frames
+
+
+def arm_factor_from_reach(local_rotmats: np.ndarray, trans: np.ndarray, rest_joints: np.ndarray,
+                          hand_targets: np.ndarray) -> float:
+    """Factor (>= 1) for the arm chains so the wrists can reach the tracked controllers.
+
+    With no T-pose in a capture, the arm span is unknown; a user with longer arms
+    than the scaled template's reaches further than its arms can. The reach needed
+    is the ``REACH_PERCENTILE``-th percentile over frames of the distance from each
+    predicted shoulder to its controller, over the arm's length (shoulder->elbow->wrist).
+
+    Args:
+        local_rotmats: (T,22,3,3) a predicted motion's local rotations.
+        trans: (T,3) [m] its translation.
+        rest_joints: (22,3) [m] its skeleton.
+        hand_targets: (T,2,3) [m] the left and right wrist trackers.
+    """
+    from .fk import forward_kinematics_np
+
+    rest = _check_rest(rest_joints, "rest_joints")
+    shoulders = forward_kinematics_np(local_rotmats, trans, rest)[0][:, [16, 17]]
+    need = np.percentile(np.linalg.norm(hand_targets - shoulders, axis=-1), REACH_PERCENTILE, axis=0)
+    length = np.array([np.linalg.norm(rest[e] - rest[s]) + np.linalg.norm(rest[w] - rest[e])
+                       for _, s, e, w in _ARMS])
+    return float(np.clip((need / length).max(), 1.0, ARM_SCALE_RANGE[1]))
+
+
+# ------------------------------------------------------------ calibration ---
+
+@dataclasses.dataclass
+class Calibration:
+    """A user's calibration.
+
+    Attributes:
+        floor_z: [m] world height of the floor.
+        head_height: [m] standing head joint height above the floor.
+        height: [m] standing height (stature) estimate, ``head_height / HEAD_JOINT_FRACTION``.
+        arm_span: [m] T-pose wrist-to-wrist distance, or None when not measured.
+        body_scale: the user's rest head height / the template's (network inputs are divided by it).
+        rest_joints: (22,3) [m] the user's skeleton, SMPL body frame.
+        offsets: device-to-joint offsets (``avatarposer.devices.DeviceOffsets``), or None.
+        residuals: measurement residuals by name, units in the name (``head_speed_m_s``, ...).
+        source: what was measured (a log path, "stream", ...).
+        floor_source: how the floor was found, one of ``FLOOR_SOURCES``.
+        head_source: how the head height was found, one of ``HEAD_SOURCES``: a still
+            standing window, a moving capture's upright head, or the given height.
+    """
+
+    floor_z: float
+    head_height: float
+    height: float
+    arm_span: float | None
+    body_scale: float
+    rest_joints: np.ndarray
+    offsets: "DeviceOffsets | None" = None
+    residuals: dict[str, float] = dataclasses.field(default_factory=dict)
+    source: str = ""
+    floor_source: str = "default"
+    head_source: str = "standing"
+
+    def __post_init__(self):
+        self._validate("Calibration")
+
+    def _validate(self, where: str) -> None:
+        for name in ("floor_z", "head_height", "height", "body_scale", "arm_span"):
+            value = getattr(self, name)
+            if value is None and name == "arm_span":
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+                raise CalibrationError(f"{where}: {name} must be a number, got {value!r}")
+            value = float(value)
+            if not math.isfinite(value):
+                raise CalibrationError(f"{where}: {name} is {value}, not a finite number")
+            if name != "floor_z" and value <= 0:
+                raise CalibrationError(f"{where}: {name} must be > 0, got {value}")
+            setattr(self, name, value)
+        rest = np.asarray(self.rest_joints, dtype=np.float64) if _is_numeric(self.rest_joints) else None
+        if rest is None or rest.shape != (NUM_JOINTS, 3):
+            shape = None if rest is None else rest.shape
+            raise CalibrationError(f"{where}: rest_joints must be 22 rows of 3 numbers [m], got shape {shape}")
+        if not np.isfinite(rest).all():
+            raise CalibrationError(f"{where}: rest_joints contain NaN or inf (row {int(np.argwhere(~np.isfinite(rest))[0][0])})")
+        self.rest_joints = rest
+        if not isinstance(self.residuals, dict):
+            raise CalibrationError(f"{where}: residuals must be an object of name: number, got {self.residuals!r}")
+        for key, value in self.residuals.items():
+            if (not isinstance(key, str) or isinstance(value, bool)
+                    or not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value)):
+                raise CalibrationError(f"{where}: residual {key!r} must be a finite number, got {value!r}")
+        self.residuals = {k: float(v) for k, v in self.residuals.items()}
+        if not isinstance(self.source, str):
+            raise CalibrationError(f"{where}: source must be a string, got {self.source!r}")
+        if self.floor_source not in FLOOR_SOURCES:
+            raise CalibrationError(f"{where}: floor_source must be one of {', '.join(FLOOR_SOURCES)}, "
+                                   f"got {self.floor_source!r}")
+        if self.head_source not in HEAD_SOURCES:
+            raise CalibrationError(f"{where}: head_source must be one of {', '.join(HEAD_SOURCES)}, "
+                                   f"got {self.head_source!r}")
+        if self.offsets is not None and not hasattr(self.offsets, "to_dict"):
+            raise CalibrationError(f"{where}: offsets must be a DeviceOffsets or None, got {type(self.offsets).__name__}")
+
+    @property
+    def skeleton(self):
+        """The user's :class:`~avatarposer.skeleton.Skeleton`."""
+        from .skeleton import Skeleton
+
+        return Skeleton(self.rest_joints, f"calibration:{self.source}" if self.source else "calibration")
+
+    def to_dict(self) -> dict:
+        """JSON-safe dict (lists and numbers), as :meth:`save` writes it."""
+        return {
+            "format": CALIBRATION_FORMAT, "version": CALIBRATION_VERSION,
+            "floor_z": self.floor_z, "head_height": self.head_height, "height": self.height,
+            "arm_span": self.arm_span, "body_scale": self.body_scale,
+            "rest_joints": self.rest_joints.tolist(),
+            "offsets": None if self.offsets is None else self.offsets.to_dict(),
+            "residuals": dict(self.residuals), "source": self.source, "floor_source": self.floor_source,
+            "head_source": self.head_source,
+        }
+
+    @classmethod
+    def from_dict(cls, d, where: str = "calibration") -> "Calibration":
+        """Inverse of :meth:`to_dict`; raises :class:`CalibrationError` naming ``where`` and the problem."""
+        if not isinstance(d, dict):
+            raise CalibrationError(f"{where}: a calibration must be a JSON object, got {type(d).__name__}")
+        if d.get("format") != CALIBRATION_FORMAT:
+            raise CalibrationError(f"{where}: not a calibration file (format {d.get('format')!r}, "
+                                   f"expected {CALIBRATION_FORMAT!r})")
+        if d.get("version") != CALIBRATION_VERSION:
+            raise CalibrationError(f"{where}: calibration version {d.get('version')!r} is not supported "
+                                   f"(this version reads {CALIBRATION_VERSION})")
+        missing = [k for k in _KEYS if k not in d]
+        unknown = sorted(set(d) - set(_KEYS))
+        if missing or unknown:
+            problems = [f"{what} keys {keys}" for what, keys in (("missing", missing), ("unknown", unknown)) if keys]
+            raise CalibrationError(f"{where}: {' and '.join(problems)}; a calibration has exactly {', '.join(_KEYS)}")
+        offsets = d["offsets"]
+        if offsets is not None:
+            from .devices import DeviceOffsets
+
+            try:
+                offsets = DeviceOffsets.from_dict(offsets, f"{where}: offsets")
+            except ValueError as exc:  # DeviceOffsetsError, its message already names where
+                raise CalibrationError(str(exc)) from None
+        fields = {k: d[k] for k in _KEYS if k not in ("format", "version", "offsets")}
+        calib = cls.__new__(cls)
+        for k, v in fields.items():
+            setattr(calib, k, v)
+        calib.offsets = offsets
+        calib._validate(where)
+        return calib
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the calibration as JSON to ``path``, atomically; returns the path."""
+        path = Path(path)
+        write_text(path, _json_text(self.to_dict()) + "\n")
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "Calibration":
+        """Read a calibration JSON file; raises :class:`CalibrationError` naming the file and the problem."""
+        path = Path(path)
+        if not path.is_file():
+            raise CalibrationError(f"{path}: no such calibration file")
+        try:
+            d = json.loads(path.read_bytes().decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            raise CalibrationError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+        except json.JSONDecodeError as exc:
+            raise CalibrationError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+        return cls.from_dict(d, str(path))
+
+
+def _json_text(value, indent: str = "") -> str:
+    """JSON with one item per line, except that a list of numbers (a joint, a matrix row) keeps to one line."""
+    inner = indent + " "
+    if isinstance(value, dict) and value:
+        items = [f"{inner}{json.dumps(k)}: {_json_text(v, inner)}" for k, v in value.items()]
+        return "{\n" + ",\n".join(items) + f"\n{indent}}}"
+    if isinstance(value, list) and value and not all(isinstance(v, (int, float)) for v in value):
+        return "[\n" + ",\n".join(inner + _json_text(v, inner) for v in value) + f"\n{indent}]"
+    return json.dumps(value, allow_nan=False)
+
+
+def _is_numeric(value) -> bool:
+    """True for a (nested) list/array of real numbers (no strings, bools or None)."""
+    try:
+        arr = np.asarray(value)
+    except (ValueError, TypeError):  # ragged nesting
+        return False
+    return arr.dtype.kind in "iuf"
+
+
+# -------------------------------------------------------------- measuring ---
+
+def _stride_speed(positions: np.ndarray, times: np.ndarray, rotations: np.ndarray | None = None):
+    """Speed [m/s] (and angular speed [deg/s]) of each frame over ``SPEED_STRIDE``.
+
+    Args:
+        positions: (T,...,3) [m]; rotations: (T,...,3,3) or None; times: (T,) [s].
+
+    Returns:
+        (T,...) speed from frame t to the first frame at least ``SPEED_STRIDE`` later
+        (NaN where there is none), and the angular speed likewise (or None).
+    """
+    n = len(times)
+    later = np.searchsorted(times, times + SPEED_STRIDE - 1e-9)
+    valid = later < n
+    later = np.minimum(later, n - 1)
+    dt = np.where(valid, times[later] - times, np.nan).reshape(n, *([1] * (positions.ndim - 2)))
+    speed = np.linalg.norm(positions[later] - positions, axis=-1) / dt
+    angular = None
+    if rotations is not None:
+        angular = np.degrees(geodesic_angle_np(rotations[later], rotations)) / dt
+    return speed, angular
+
+
+def _tilt_deg(rotations: np.ndarray) -> np.ndarray:
+    """(...) angle [deg] of a joint's up axis (body +y, column 1 of (...,3,3)) from world +z."""
+    return np.degrees(np.arccos(np.clip(rotations[..., 2, 1], -1.0, 1.0)))
+
+
+def _body_frames(head_rotations: np.ndarray, head_positions: np.ndarray) -> np.ndarray:
+    """(T,3,3) upright body frame (body -> world) facing the head's heading (``model.head_heading``)."""
+    import torch
+
+    from .features import tracker_features
+    from .model import head_heading
+
+    rot = torch.as_tensor(np.concatenate([head_rotations[:1], head_rotations])[:, None])
+    pos = torch.as_tensor(np.concatenate([head_positions[:1], head_positions])[:, None])
+    cos, sin, _ = head_heading(tracker_features(rot, pos))
+    # The body's forward (+z) points world -y under BODY_TO_WORLD: turn it by heading + 90 deg.
+    c, s = -sin.numpy(), cos.numpy()
+    yaw = np.zeros((len(c), 3, 3))
+    yaw[:, 0, 0], yaw[:, 0, 1], yaw[:, 1, 0], yaw[:, 1, 1], yaw[:, 2, 2] = c, -s, s, c, 1.0
+    return yaw @ BODY_TO_WORLD
+
+
+@dataclasses.dataclass
+class _Window:
+    start: int
+    stop: int
+    time: float  # [s] start
+    head_speed: float
+    wrist_speed: float
+    tilt_deg: float
+
+
+def _windows(times: np.ndarray, seconds: float, head_speed, wrist_speed, tilt) -> list[_Window]:
+    """Windows of ``seconds`` starting every ~``seconds / 10``, with their mean speeds and tilt.
+
+    A window with a NaN tilt (the head lost) is left out; NaN speeds (a wrist lost
+    for a few frames) are left out of the means.
+    """
+    n = len(times)
+    ends = np.searchsorted(times, times + seconds, side="right")
+    step = max(1, int(round(seconds / 10 * n / max(times[-1] - times[0], 1e-9))))
+    out = []
+    for i in range(0, n, step):
+        stop = ends[i]
+        if times[stop - 1] - times[i] < 0.9 * seconds:  # the end, or a gap in the capture
+            if stop == n:
+                break
+            continue
+        hs, ws = head_speed[i:stop], wrist_speed[i:stop]
+        keep = np.isfinite(hs) & np.isfinite(ws)
+        # Only speeds measured inside the window count (a stride crossing its end does not).
+        keep &= np.searchsorted(times, times[i:stop] + SPEED_STRIDE - 1e-9) < stop
+        if keep.sum() < 2 or not np.isfinite(tilt[i:stop]).all():
+            continue
+        out.append(_Window(i, stop, float(times[i]), float(hs[keep].mean()), float(ws[keep].mean()),
+                           float(tilt[i:stop].mean())))
+    return out
+
+
+def _tracker_index(signals: "TrackerSignals", joint: int) -> int:
+    if joint not in signals.joints:
+        raise CalibrationError(f"calibration needs trackers on the head and both wrists (SMPL joints 15, 20, 21), "
+                               f"got joints {tuple(signals.joints)}")
+    return list(signals.joints).index(joint)
+
+
+def _frame_times(signals: "TrackerSignals") -> np.ndarray:
+    times = getattr(signals, "times", None)
+    return np.arange(len(signals.positions)) / signals.fps if times is None else np.asarray(times, np.float64)
+
+
+def _residual_text(res: dict[str, float]) -> str:
+    return ", ".join(f"{k} {v:.3g}" for k, v in res.items())
+
+
+def calibrate(signals: "TrackerSignals", template_rest: np.ndarray, *, floor_z: float | None = None,
+              height: float | None = None, window_seconds: float = 1.0, search_seconds: float | None = None,
+              max_head_speed: float = MAX_HEAD_SPEED, max_wrist_speed: float = MAX_WRIST_SPEED,
+              require_still: bool = True, offsets: "DeviceOffsets | None" = None,
+              source: str = "tracker signals") -> Calibration:
+    """Measure a user from a tracker capture and scale ``template_rest`` to them.
+
+    Args:
+        signals: world poses (z-up, metres) of the head (15) and wrist (20, 21)
+            joints, any rate (``signals.times`` when set, else ``fps``).
+        template_rest: (22,3) [m] the template skeleton (the network's training body).
+        floor_z: [m] the floor's world height when known; a controller lying on the
+            floor in the capture takes precedence.
+        height: [m] the user's height (stature), when known: the head height is then
+            ``HEAD_JOINT_FRACTION * height``, and without another floor the floor is
+            the standing head minus that.
+        window_seconds: [s] length of the still windows (standing, T-/A-pose).
+        search_seconds: [s] search only the capture's first seconds; None: all of it.
+        max_head_speed, max_wrist_speed: [m/s] limits of the standing window's mean
+            head speed and the faster wrist's mean speed.
+        require_still: reject a capture without a still standing window (the
+            default). False: estimate the standing head from the capture's upright
+            head instead (its ``UPRIGHT_PERCENTILE``-th percentile height, scaled by
+            ``STANDING_HEAD_RATIO / UPRIGHT_HEAD_RATIO``; ``head_source`` "moving"):
+            for logs that start in motion, about 1-2 % less accurate.
+        offsets: the device-to-joint offsets that made these joint poses, or None;
+            they locate a floor-resting controller's grip and are kept in the result.
+        source: names the capture in messages and in ``Calibration.source``.
+
+    Returns:
+        A :class:`Calibration` with residuals ``head_speed_m_s``, ``wrist_speed_m_s``,
+        ``head_tilt_deg``, ``window_start_s`` (of the stillest window) and, when
+        measured, the floor's (``floor_*``), the height's (``height_mismatch_m``), the
+        arms' (``arm_*``) and a moving capture's ``upright_fraction``.
+
+    Raises:
+        CalibrationError: no still, upright window with ``require_still`` (the message
+            gives the stillest window's residuals and the limits), a head height outside
+            ``HEAD_HEIGHT_RANGE``, or an implausible arm span.
+    """
+    rest = _check_rest(template_rest)
+    head_i, left_i, right_i = (_tracker_index(signals, j) for j in (HEAD, LEFT_WRIST, RIGHT_WRIST))
+    if height is not None and not (np.isfinite(height) and height > 0):
+        raise CalibrationError(f"{source}: height must be a positive number of metres, got {height}")
+    if floor_z is not None and not np.isfinite(floor_z):
+        raise CalibrationError(f"{source}: floor_z must be a finite number of metres, got {floor_z}")
+    if search_seconds is not None and not search_seconds > 0:
+        raise CalibrationError(f"{source}: search_seconds must be > 0 or None, got {search_seconds}")
+    times = _frame_times(signals)
+    n = len(times) if search_seconds is None else int(np.searchsorted(times, times[0] + search_seconds, "right"))
+    times, pos, rot = times[:n], signals.positions[:n], signals.rotations[:n]
+    if not window_seconds > 0:
+        raise CalibrationError(f"{source}: window_seconds must be > 0, got {window_seconds}")
+    if len(times) < 2 or times[-1] - times[0] < 0.9 * window_seconds:
+        raise CalibrationError(f"{source}: the capture searched is {times[-1] - times[0]:.2f} s long; "
+                               f"calibration needs at least one {window_seconds:g} s window")
+    speed, angular = _stride_speed(pos, times, rot)  # (T,K)
+    head_speed, wrist_speed = speed[:, head_i], np.maximum(speed[:, left_i], speed[:, right_i])
+    tilt = _tilt_deg(rot[:, head_i])
+
+    # Standing: the stillest upright window.
+    windows = _windows(times, window_seconds, head_speed, wrist_speed, tilt)
+    if not windows:
+        raise CalibrationError(f"{source}: no {window_seconds:g} s window with every tracker present")
+
+    def score(w: _Window) -> float:
+        return max(w.head_speed / max_head_speed, w.wrist_speed / max_wrist_speed, w.tilt_deg / MAX_HEAD_TILT_DEG)
+
+    best = min(windows, key=score)
+    residuals = {"head_speed_m_s": best.head_speed, "wrist_speed_m_s": best.wrist_speed,
+                 "head_tilt_deg": best.tilt_deg, "window_start_s": best.time}
+    if score(best) <= 1:  # the standing head, as it is
+        head_source, head_z, to_standing = "standing", float(np.median(pos[best.start:best.stop, head_i, 2])), 1.0
+    else:
+        span = "" if search_seconds is None else f" in the first {search_seconds:g} s"
+        moving = (f"{source}: the capture never stands still{span}: the stillest {window_seconds:g} s window "
+                  f"(at {best.time:.2f} s) has head speed {best.head_speed:.3f} m/s (max {max_head_speed:g}), "
+                  f"wrist speed {best.wrist_speed:.3f} m/s (max {max_wrist_speed:g}), head tilt {best.tilt_deg:.1f} "
+                  f"deg (max {MAX_HEAD_TILT_DEG:g})")
+        upright = (tilt <= MAX_HEAD_TILT_DEG) & np.isfinite(pos[:, head_i, 2])
+        if require_still or not upright.any():
+            hint = f"stand upright and still for {window_seconds:g} s" if require_still else "the head is never upright"
+            raise CalibrationError(f"{moving}; {hint}")
+        # A high percentile of the upright head stands for the standing head (UPRIGHT_HEAD_RATIO).
+        head_source, head_z = "moving", float(np.percentile(pos[upright, head_i, 2], UPRIGHT_PERCENTILE))
+        to_standing = STANDING_HEAD_RATIO / UPRIGHT_HEAD_RATIO
+        residuals["upright_fraction"] = float(upright.mean())
+
+    # Floor. head_z - floor is the head height in the measured frames; times to_standing, standing.
+    floor_source = "default"
+    floor = _floor_from_controller(times, pos, rot, speed, angular, (left_i, right_i), head_z, offsets, residuals)
+    if floor is not None:
+        floor_source = "controller"
+        if floor_z is not None:
+            residuals["floor_vs_given_m"] = floor - float(floor_z)
+    elif floor_z is not None:
+        floor, floor_source = float(floor_z), "given"
+    elif height is not None:
+        floor, floor_source = head_z - HEAD_JOINT_FRACTION * float(height) / to_standing, "height"
+    else:
+        floor = 0.0
+
+    if height is not None:
+        head_height, head_source = HEAD_JOINT_FRACTION * float(height), "height"
+        if floor_source != "height":
+            residuals["height_mismatch_m"] = (head_z - floor) * to_standing - head_height
+    else:
+        head_height = (head_z - floor) * to_standing
+    if not HEAD_HEIGHT_RANGE[0] <= head_height <= HEAD_HEIGHT_RANGE[1]:
+        raise CalibrationError(
+            f"{source}: the standing head is {head_height:.3f} m above the floor at z = {floor:.3f} m "
+            f"({floor_source}), outside {HEAD_HEIGHT_RANGE[0]}-{HEAD_HEIGHT_RANGE[1]} m: is the user sitting or "
+            f"crouching, or is the floor elsewhere? give the floor height or the user's height")
+    scale = head_height / STANDING_HEAD_RATIO / rest_head_height(rest)
+
+    arm_span = _arm_span(times, pos, rot, speed, (head_i, left_i, right_i), rest * scale, window_seconds,
+                         max_head_speed, residuals)
+    try:
+        user_rest = scale_skeleton(rest, head_height, arm_span)
+    except CalibrationError as exc:  # an implausible span
+        raise CalibrationError(f"{source}: {exc}") from None
+    if arm_span is not None:
+        residuals["arm_span_fit_m"] = float(np.linalg.norm(user_rest[LEFT_WRIST] - user_rest[RIGHT_WRIST]) - arm_span)
+    return Calibration(floor_z=floor, head_height=head_height, height=head_height / HEAD_JOINT_FRACTION,
+                       arm_span=arm_span, body_scale=rest_head_height(user_rest) / rest_head_height(rest),
+                       rest_joints=user_rest, offsets=offsets, residuals=residuals, source=source,
+                       floor_source=floor_source, head_source=head_source)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) index ranges where ``mask`` is True."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return list(zip(edges[::2], edges[1::2]))
+
+
+def _floor_from_controller(times, pos, rot, speed, angular, wrists, head_z, offsets, residuals) -> float | None:
+    """Floor z [m] from a controller resting on the floor, or None; adds ``floor_*`` residuals."""
+    found = []
+    for k, name in zip(wrists, ("left_wrist", "right_wrist")):
+        grip = pos[:, k]
+        if offsets is not None:  # undo the wrist offset: grip = p_wrist - R_grip t, R_grip = R_wrist rot^T
+            off = getattr(offsets, name)
+            grip = grip - rot[:, k] @ np.asarray(off.rotation).T @ np.asarray(off.translation)
+        z = grip[:, 2]
+        lowest = np.nanmin(z)
+        resting = ((speed[:, k] < FLOOR_MAX_SPEED) & (angular[:, k] < FLOOR_MAX_ANGULAR_SPEED_DEG)
+                   & (z <= lowest + FLOOR_NEAR_MINIMUM) & (head_z - z >= FLOOR_MIN_DROP))
+        for start, stop in _runs(resting):
+            # A run's last frame's speed reaches SPEED_STRIDE past it, so the run lasts that much longer.
+            if times[stop - 1] - times[start] + SPEED_STRIDE >= FLOOR_MIN_SECONDS:
+                found.append((z[start:stop], speed[start:stop, k]))
+    if not found:
+        return None
+    z = np.concatenate([f[0] for f in found])
+    residuals["floor_controller_speed_m_s"] = float(np.concatenate([f[1] for f in found]).mean())
+    residuals["floor_spread_m"] = float(np.ptp([np.median(f[0]) for f in found]))
+    return float(np.median(z)) - GRIP_HEIGHT_ON_FLOOR
+
+
+def _arm_span(times, pos, rot, speed, trackers, rest, window_seconds, max_head_speed, residuals) -> float | None:
+    """T-pose or A-pose arm span [m] of the stillest such window, or None; adds ``arm_*`` residuals.
+
+    ``rest`` is the template uniformly scaled to the user; its shoulders, hung from
+    the tracked head in the head's heading frame, give the arms' angles.
+    """
+    head_i, left_i, right_i = trackers
+    body = _body_frames(rot[:, head_i], pos[:, head_i])  # (T,3,3)
+    arms = []  # per side: wrist world (T,3), shoulder world (T,3), arm in body axes (T,3)
+    for (_, shoulder, _, wrist), k in zip(_ARMS, (left_i, right_i)):
+        s = pos[:, head_i] + body @ (rest[shoulder] - rest[HEAD])
+        arms.append((pos[:, k], s, np.einsum("tji,tj->ti", body, pos[:, k] - s)))
+    side = np.array([1.0, -1.0])  # the left arm points to body +x, the right to -x
+    lateral = np.stack([a[2][:, 0] for a in arms], 1) * side  # (T,2)
+    forward = np.stack([a[2][:, 2] for a in arms], 1)
+    reach = np.stack([np.linalg.norm(a[2], axis=-1) for a in arms], 1)
+    elevation = np.degrees(np.arcsin(np.clip(np.stack([a[2][:, 1] for a in arms], 1) / reach, -1, 1)))
+    rest_reach = np.array([np.linalg.norm(rest[w] - rest[s]) for _, s, _, w in _ARMS])
+    ok = ((lateral > 0) & (np.degrees(np.arctan2(np.abs(forward), lateral)) <= ARM_MAX_FORWARD_DEG)
+          & (elevation >= APOSE_MIN_ELEVATION_DEG) & (elevation <= TPOSE_MAX_ELEVATION_DEG)
+          & (reach >= ARM_MIN_EXTENSION * rest_reach)).all(1)
+    ok &= np.abs(elevation[:, 0] - elevation[:, 1]) <= ARM_MAX_ASYMMETRY_DEG
+    wrist_speed = np.maximum(speed[:, left_i], speed[:, right_i])
+    candidates = [w for w in _windows(times, window_seconds, speed[:, head_i], wrist_speed, np.zeros(len(times)))
+                  if ok[w.start:w.stop].all() and w.head_speed <= max_head_speed and w.wrist_speed <= ARM_MAX_WRIST_SPEED]
+    if not candidates:
+        return None
+    # A T-pose needs no shoulder estimate: take the stillest one, else the stillest A-pose.
+    level = [w for w in candidates if (np.abs(elevation[w.start:w.stop]) <= TPOSE_MAX_ELEVATION_DEG).all()]
+    w = min(level or candidates, key=lambda w: max(w.head_speed / max_head_speed, w.wrist_speed / ARM_MAX_WRIST_SPEED))
+    sl = slice(w.start, w.stop)
+    elev = float(elevation[sl].mean())
+    if level:  # T-pose: the wrists' distance itself
+        span = float(np.median(np.linalg.norm(arms[0][0][sl] - arms[1][0][sl], axis=-1)))
+    else:  # A-pose: each arm raised to the skeleton's T-pose direction about its shoulder, keeping its reach
+        tpose = [a[1][sl] + (body[sl] @ (rest[wr] - rest[sh])) * (reach[sl, i] / rest_reach[i])[:, None]
+                 for i, (a, (_, sh, _, wr)) in enumerate(zip(arms, _ARMS))]
+        span = float(np.median(np.linalg.norm(tpose[0] - tpose[1], axis=-1)))
+    residuals.update({"arm_elevation_deg": elev, "arm_asymmetry_m": float(np.abs(reach[sl, 0] - reach[sl, 1]).mean()),
+                      "arm_window_start_s": w.time, "arm_wrist_speed_m_s": w.wrist_speed})
+    return span
+
+
+# ------------------------------------------------------------ the ratio ---
+
+_STAND_HEAD_SPEED, _STAND_WRIST_SPEED = 0.05, 0.15  # [m/s]
+_STAND_TRUNK_TILT_DEG = 10.0  # pelvis -> neck from vertical
+_STAND_FEET_LIFT = 0.03  # [m] toes and ankles within this of their height standing flat
+_STAND_PELVIS_FRACTION = 0.85  # pelvis above this share of its rest height above the sole
+_STAND_MIN_FRAMES = 10
+
+
+def measure_head_ratios(motions: Iterable["Motion"]) -> np.ndarray:
+    """Per clip, head joint height above the floor / rest head height (:func:`rest_head_height`).
+
+    The floor of each clip is its lowest foot joint over the clip minus
+    :func:`sole_clearance`. Two statistics per clip:
+
+    * standing: the median over its still, upright standing frames: the head moves
+      under 5 cm/s and the wrists under 15 cm/s (over ``SPEED_STRIDE``), the
+      pelvis-to-neck line is within 10 deg of vertical, every foot joint is within
+      3 cm of its standing-flat height, and the pelvis is above 85 % of its rest
+      height; NaN for a clip with fewer than 10 such frames. ``STANDING_HEAD_RATIO``
+      is its median over the training clips.
+    * upright: the 90th percentile over every frame whose head is upright (tilt at
+      most ``MAX_HEAD_TILT_DEG``), whatever the body does: what trackers alone show
+      of a moving capture. ``UPRIGHT_HEAD_RATIO`` is its median.
+
+    Args:
+        motions: SMPL-22 motions (z-up world).
+
+    Returns:
+        (N,2) ratios, columns standing and upright.
+    """
+    out = []
+    for motion in motions:
+        pos, rot = motion.forward_kinematics()
+        rest = motion.rest_joints
+        clearance = sole_clearance(rest)
+        feet = list(FOOT_JOINTS)
+        rest_sole = rest[feet, 1].min() - clearance
+        floor = pos[:, feet, 2].min() - clearance
+        speed, _ = _stride_speed(pos, np.arange(len(pos)) / motion.fps)
+        trunk = pos[:, 12] - pos[:, 0]
+        trunk_tilt = np.degrees(np.arccos(np.clip(trunk[:, 2] / np.linalg.norm(trunk, axis=-1), -1, 1)))
+        flat = rest[feet, 1] - rest_sole  # each foot joint's height standing flat
+        still = ((speed[:, HEAD] < _STAND_HEAD_SPEED) & (speed[:, [LEFT_WRIST, RIGHT_WRIST]].max(1) < _STAND_WRIST_SPEED)
+                 & (trunk_tilt < _STAND_TRUNK_TILT_DEG)
+                 & (pos[:, feet, 2] - floor < flat + _STAND_FEET_LIFT).all(1)
+                 & (pos[:, 0, 2] - floor > _STAND_PELVIS_FRACTION * (rest[0, 1] - rest_sole)))
+        ratio = (pos[:, HEAD, 2] - floor) / rest_head_height(rest)
+        upright = _tilt_deg(rot[:, HEAD]) <= MAX_HEAD_TILT_DEG
+        out.append((float(np.median(ratio[still])) if still.sum() >= _STAND_MIN_FRAMES else math.nan,
+                    float(np.percentile(ratio[upright], UPRIGHT_PERCENTILE)) if upright.any() else math.nan))
+    return np.array(out).reshape(-1, 2)
+
+
+# ---------------------------------------------------------- device offsets ---
+
+def calibrate_offsets(convention: str, positions: np.ndarray, quaternions_xyzw: np.ndarray, *,
+                      times: np.ndarray | None = None, fps: float | None = None, family: str = "generic",
+                      window_seconds: float = 1.0, max_speed: float = ARM_MAX_WRIST_SPEED,
+                      source: str = "device poses") -> tuple["DeviceOffsets", dict[str, float]]:
+    """Device-to-joint offset rotations from a T-pose capture of device poses.
+
+    The user stands in a T-pose, looking ahead, holding the controllers with the
+    palms down. SMPL's T-pose then fixes every joint's world rotation: all equal
+    the root's, upright and facing the head's heading. For each device,
+    ``rotation = R_device^T R_joint`` (``R_joint = R_device @ rotation``), averaged
+    over the stillest T-pose window. Translations stay the family's defaults: a
+    T-pose does not separate them from the skeleton's proportions.
+
+    Args:
+        convention: a device convention of ``avatarposer.devices.CONVENTIONS`` (not "world").
+        positions: (T,3,3) device positions (head view, left grip, right grip) in that convention.
+        quaternions_xyzw: (T,3,4) device rotations, xyzw, in that convention.
+        times: (T,) [s] timestamps, or None for frames at ``fps``.
+        fps: frame rate when ``times`` is None.
+        family: device family whose default offsets give the translations (``DEFAULT_OFFSETS``).
+        window_seconds: [s] length of the still T-pose window.
+        max_speed: [m/s] mean speed limit of every device in that window.
+        source: names the capture in messages.
+
+    Returns:
+        (offsets, residuals): residuals ``still_speed_m_s``, ``head_pitch_deg`` (view
+        above the horizon), ``grip_level_deg``, ``grip_span_m``, ``*_vs_default_deg``
+        per device, ``mirror_asymmetry_deg`` (left vs mirrored right grip offset),
+        ``rotation_spread_deg`` (largest wobble in the window) and ``window_start_s``.
+    """
+    from .devices import DEFAULT_OFFSETS, DeviceOffsets, JointOffset, device_to_joint_poses
+    from .rotations import quaternion_to_matrix_np
+
+    if convention == "world":
+        raise CalibrationError(f"{source}: convention 'world' gives joint poses, not device poses; "
+                               f"device offsets need the headset's and controllers' own poses")
+    if family not in DEFAULT_OFFSETS:
+        raise CalibrationError(f"{source}: unknown device family {family!r}; known: {', '.join(DEFAULT_OFFSETS)}")
+    positions, quaternions_xyzw = np.asarray(positions, np.float64), np.asarray(quaternions_xyzw, np.float64)
+    if positions.ndim != 3 or positions.shape[1:] != (3, 3) or quaternions_xyzw.shape != (*positions.shape[:2], 4):
+        raise CalibrationError(f"{source}: positions must be (T,3,3) and quaternions (T,3,4) for head, left and "
+                               f"right devices, got {positions.shape} and {quaternions_xyzw.shape}")
+    if times is None:
+        if fps is None or not fps > 0:
+            raise CalibrationError(f"{source}: give times or fps > 0")
+        times = np.arange(len(positions)) / float(fps)
+    times = np.asarray(times, np.float64)
+    default = DEFAULT_OFFSETS[family]
+    identity = JointOffset(np.eye(3), np.zeros(3))
+    world_pos, world_quat = device_to_joint_poses(
+        convention, positions, quaternions_xyzw, DeviceOffsets(identity, identity, identity, family))
+    norm = np.linalg.norm(world_quat, axis=-1, keepdims=True)
+    bad = ~(np.isfinite(world_pos).all(-1) & np.isfinite(world_quat).all(-1) & (norm[..., 0] > 1e-6)).all(-1)
+    world_quat = np.where(bad[:, None, None], [1.0, 0.0, 0.0, 0.0], world_quat / np.where(norm > 1e-6, norm, 1.0))
+    world_rot = quaternion_to_matrix_np(world_quat)  # (T,3,3,3) device frame -> world
+    world_pos = np.where(bad[:, None, None], np.nan, world_pos)
+    speed, _ = _stride_speed(world_pos, times)
+    device_speed = speed.max(1)  # NaN where a device is missing
+    # The view looks along device -z with +y up, +x right: as a body frame (+z forward, +x left) that is
+    # the view turned 180 deg about its y axis; its heading gives the T-pose's root.
+    view_as_body = world_rot[:, 0] @ np.diag([-1.0, 1.0, -1.0])
+    root = _body_frames(view_as_body, np.nan_to_num(world_pos[:, 0]))  # (T,3,3)
+    across = world_pos[:, 1] - world_pos[:, 2]  # right grip -> left grip: the body's left in a T-pose
+    span = np.linalg.norm(across, axis=-1)
+    level = np.degrees(np.arcsin(np.clip(across[:, 2] / np.maximum(span, 1e-9), -1, 1)))
+    lateral = np.degrees(np.arccos(np.clip(np.einsum("ti,ti->t", across, root[:, :, 0]) / np.maximum(span, 1e-9),
+                                           -1, 1)))
+    windows = _windows(times, window_seconds, device_speed, device_speed, np.zeros(len(times)))
+    if not windows:
+        raise CalibrationError(f"{source}: no {window_seconds:g} s window with every device tracked")
+
+    def geometry(w: _Window) -> dict[str, float]:
+        sl = slice(w.start, w.stop)
+        return {"still_speed_m_s": w.head_speed, "window_start_s": w.time, "grip_level_deg": float(np.median(level[sl])),
+                "grip_span_m": float(np.median(span[sl])), "grip_lateral_deg": float(np.median(lateral[sl]))}
+
+    def is_tpose(g: dict[str, float]) -> bool:
+        return (abs(g["grip_level_deg"]) <= OFFSETS_MAX_LEVEL_DEG and g["grip_span_m"] >= OFFSETS_MIN_GRIP_SPAN
+                and g["grip_lateral_deg"] <= ARM_MAX_FORWARD_DEG)
+
+    tposes = [w for w in windows if is_tpose(geometry(w))]
+    best = min(tposes or windows, key=lambda w: w.head_speed)
+    residuals = geometry(best)
+    limits = (f"limits: speed {max_speed:g} m/s, grips level within {OFFSETS_MAX_LEVEL_DEG:g} deg, at least "
+              f"{OFFSETS_MIN_GRIP_SPAN:g} m apart, within {ARM_MAX_FORWARD_DEG:g} deg of the view's left-right axis")
+    if not tposes:
+        raise CalibrationError(f"{source}: no T-pose facing the view: the stillest {window_seconds:g} s window has "
+                               f"{_residual_text(residuals)} ({limits}); hold a T-pose, palms down, looking ahead")
+    if best.head_speed > max_speed:
+        raise CalibrationError(f"{source}: the T-pose never holds still: the stillest {window_seconds:g} s window has "
+                               f"{_residual_text(residuals)} ({limits}); hold it for {window_seconds:g} s")
+    sl = slice(best.start, best.stop)
+    mean_rot = [Rotation.from_matrix(world_rot[sl, k]).mean().as_matrix() for k in range(3)]
+    body = Rotation.from_matrix(root[sl]).mean().as_matrix()
+    residuals["rotation_spread_deg"] = max(float(np.degrees(geodesic_angle_np(world_rot[sl, k], mean_rot[k])).max())
+                                           for k in range(3))
+    residuals["head_pitch_deg"] = math.degrees(math.asin(np.clip(-mean_rot[0][2, 2], -1, 1)))
+    rotations = [r.T @ body for r in mean_rot]  # R_joint = R_device @ rotation; every T-pose joint is at the root's
+    names = ("head", "left_wrist", "right_wrist")
+    for name, r in zip(names, rotations):
+        residuals[f"{name}_vs_default_deg"] = float(np.degrees(geodesic_angle_np(
+            r, np.asarray(getattr(default, name).rotation, np.float64))))
+    mirror = np.diag([-1.0, 1.0, 1.0])  # device +x right and joint +x left both flip across the body's midplane
+    residuals["mirror_asymmetry_deg"] = float(np.degrees(geodesic_angle_np(rotations[1], mirror @ rotations[2] @ mirror)))
+    offsets = DeviceOffsets(*(JointOffset(r, np.asarray(getattr(default, name).translation, np.float64).copy())
+                              for name, r in zip(names, rotations)), family)
+    return offsets, residuals

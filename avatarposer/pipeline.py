@@ -1,0 +1,102 @@
+"""Offline pose from a headset log: tracker input alone, any rate, a user of unknown size.
+
+:func:`predict_from_trackers` is what ``avatarposer demo --input log.csv`` runs:
+
+1. calibration: the given one, or measured from the log's first seconds
+   (``calibration.calibrate``): floor, the user's head height and arm span, the
+   avatar skeleton (the network's training body scaled to the user) and ``body_scale``;
+2. positions are taken relative to the measured floor (world z-up, floor z = 0);
+3. the log is resampled from its own timestamps to the model's 60 Hz
+   (``resample.resample_tracker_signals``; gaps over 100 ms flagged);
+4. the network predicts at 60 Hz with inputs at its training body's size;
+   root placement and arm IK use the user's skeleton;
+5. the prediction comes back at the log's own timestamps
+   (``resample.motion_at_times``), then the root is placed on the tracked head and
+   the arms are solved onto the tracked wrists again at those timestamps; when no
+   T-pose measured the arm span, the arms are first lengthened until they reach the
+   controllers (``calibration.arm_factor_from_reach``).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from .calibration import Calibration, arm_factor_from_reach, calibrate, scale_arms
+from .features import TrackerSignals
+from .ik import refine_arms
+from .model import Predictor, root_translation
+from .motion import DEFAULT_FPS, Motion
+from .resample import motion_at_times, resample_tracker_signals
+from .rotations import matrix_to_axis_angle_np
+from .skeleton import HEAD, LEFT_WRIST, RIGHT_WRIST
+
+
+@dataclasses.dataclass
+class TrackerPrediction:
+    """What :func:`predict_from_trackers` gives.
+
+    Attributes:
+        motion: the prediction at the input's own timestamps (floor at z = 0).
+        motion_60hz: the prediction on the model's 60 Hz grid, from the first input timestamp.
+        calibration: the calibration used (given, or measured from the log).
+        gap: (N,) bool, 60 Hz frames inside an input gap over 100 ms.
+        times: (T,) [s] the input timestamps (``motion``'s frames).
+    """
+
+    motion: Motion
+    motion_60hz: Motion
+    calibration: Calibration
+    gap: np.ndarray
+    times: np.ndarray
+
+
+def floor_relative(signals: TrackerSignals, floor_z: float) -> TrackerSignals:
+    """``signals`` with the floor moved to z = 0 (positions minus ``floor_z`` [m] in z)."""
+    positions = signals.positions.copy()
+    positions[..., 2] -= floor_z
+    return dataclasses.replace(signals, positions=positions)
+
+
+def predict_from_trackers(predictor: Predictor, signals: TrackerSignals, calibration: Calibration | None = None,
+                          ik: str = "fast") -> TrackerPrediction:
+    """Full-body motion from head and wrist tracker poses alone (no skeleton given).
+
+    Args:
+        predictor: a loaded model.
+        signals: world poses of the SMPL head and wrist joints, any rate, with or
+            without timestamps (``TrackerSignals.times``).
+        calibration: the user's calibration (``avatarposer calibrate``); measured from
+            the log's first seconds when None.
+        ik: ``'fast'``, ``'adam'`` or ``'none'``.
+
+    Returns:
+        A :class:`TrackerPrediction`.
+    """
+    if calibration is None:
+        calibration = calibrate(signals, predictor.training_rest_joints, require_still=False,
+                                source="measured from the log (automatic)")
+    signals = floor_relative(signals, calibration.floor_z)
+    times = signals.frame_times()
+    resampled = resample_tracker_signals(signals, DEFAULT_FPS)
+    rest = calibration.rest_joints
+    motion60 = predictor.predict_motion(resampled.signals, rest, ik=ik, body_scale=calibration.body_scale)
+    motion = motion_at_times(motion60, times, start=float(resampled.times[0]))
+    # Root on the tracked head and hands on the controllers at the input's own timestamps.
+    joints = list(signals.joints)
+    local = torch.as_tensor(motion.local_rotmats())
+    pos = torch.as_tensor(signals.positions)
+    trans = root_translation(local, pos[:, joints.index(HEAD)], torch.as_tensor(rest))
+    hands = pos[:, [joints.index(LEFT_WRIST), joints.index(RIGHT_WRIST)]]
+    if calibration.arm_span is None:  # no T-pose measured the arms: make them reach the controllers
+        factor = arm_factor_from_reach(local.numpy(), trans.numpy(), rest, hands.numpy())
+        if factor > 1.0:
+            rest = scale_arms(rest, factor)
+            calibration = dataclasses.replace(calibration, rest_joints=rest, residuals={
+                **calibration.residuals, "arm_factor_from_reach": factor})
+            trans = root_translation(local, pos[:, joints.index(HEAD)], torch.as_tensor(rest))
+    local = refine_arms(local, trans, torch.as_tensor(rest), hands, "fast" if ik == "adam" else ik)
+    motion = Motion(matrix_to_axis_angle_np(local.numpy()), trans.numpy(), rest, motion.fps,
+                    f"{motion60.source}, at the input timestamps")
+    return TrackerPrediction(motion, motion60, calibration, resampled.gap, times)
