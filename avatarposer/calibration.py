@@ -176,7 +176,8 @@ def _arm_scale(rest: np.ndarray, arm_span: float) -> float:
     return (-qb + math.sqrt(disc)) / (2 * qa) if disc >= 0 else -1.0
 
 
-def scale_skeleton(template_rest: np.ndarray, head_height: float, arm_span: float | None = None) -> np.ndarray:
+def scale_skeleton(template_rest: np.ndarray, head_height: float, arm_span: float | None = None,
+                   template_head_height: float | None = None) -> np.ndarray:
     """The template skeleton scaled to a user.
 
     Args:
@@ -189,6 +190,9 @@ def scale_skeleton(template_rest: np.ndarray, head_height: float, arm_span: floa
             collar->shoulder->elbow->wrist bones of both arms are scaled by one
             factor so the rest wrists are ``arm_span`` apart; the rest keeps the
             template's proportions.
+        template_head_height: [m] the template body's standing head height measured the
+            same way (``Predictor.training_head_height``); when given, the uniform scale is
+            ``head_height / template_head_height`` and ``STANDING_HEAD_RATIO`` is not used.
 
     Returns:
         (22,3) [m] the user's rest joints.
@@ -196,7 +200,7 @@ def scale_skeleton(template_rest: np.ndarray, head_height: float, arm_span: floa
     rest = _check_rest(template_rest)
     if not (np.isfinite(head_height) and head_height > 0):
         raise CalibrationError(f"head_height must be a positive number of metres, got {head_height}")
-    scaled = rest * (head_height / STANDING_HEAD_RATIO / rest_head_height(rest))
+    scaled = rest * _uniform_scale(rest, head_height, template_head_height)
     if arm_span is None:
         return scaled
     if not (np.isfinite(arm_span) and arm_span > 0):
@@ -208,6 +212,14 @@ def scale_skeleton(template_rest: np.ndarray, head_height: float, arm_span: floa
             f"arm span {arm_span:.3f} m is implausible for a head height of {head_height:.3f} m (the scaled skeleton's "
             f"span is {uniform:.3f} m; arms would be scaled by {a:.2f}, allowed {ARM_SCALE_RANGE[0]}-{ARM_SCALE_RANGE[1]})")
     return scale_arms(scaled, a)
+
+
+def _uniform_scale(rest: np.ndarray, head_height: float, template_head_height: float | None) -> float:
+    if template_head_height is None:
+        return head_height / STANDING_HEAD_RATIO / rest_head_height(rest)
+    if not (np.isfinite(template_head_height) and template_head_height > 0):
+        raise CalibrationError(f"template_head_height must be a positive number of metres, got {template_head_height}")
+    return head_height / template_head_height
 
 
 def scale_arms(rest_joints: np.ndarray, factor: float) -> np.ndarray:
@@ -517,7 +529,7 @@ def calibrate(signals: "TrackerSignals", template_rest: np.ndarray, *, floor_z: 
               height: float | None = None, window_seconds: float = 1.0, search_seconds: float | None = None,
               max_head_speed: float = MAX_HEAD_SPEED, max_wrist_speed: float = MAX_WRIST_SPEED,
               require_still: bool = True, offsets: "DeviceOffsets | None" = None,
-              source: str = "tracker signals") -> Calibration:
+              source: str = "tracker signals", template_head_height: float | None = None) -> Calibration:
     """Measure a user from a tracker capture and scale ``template_rest`` to them.
 
     Args:
@@ -541,6 +553,10 @@ def calibrate(signals: "TrackerSignals", template_rest: np.ndarray, *, floor_z: 
         offsets: the device-to-joint offsets that made these joint poses, or None;
             they locate a floor-resting controller's grip and are kept in the result.
         source: names the capture in messages and in ``Calibration.source``.
+        template_head_height: [m] the template body's standing head height as this
+            function measures it on the template's own data
+            (``Predictor.training_head_height``); then ``body_scale`` is exactly the
+            ratio the network's inputs need. None: from ``STANDING_HEAD_RATIO``.
 
     Returns:
         A :class:`Calibration` with residuals ``head_speed_m_s``, ``wrist_speed_m_s``,
@@ -626,12 +642,12 @@ def calibrate(signals: "TrackerSignals", template_rest: np.ndarray, *, floor_z: 
             f"{source}: the standing head is {head_height:.3f} m above the floor at z = {floor:.3f} m "
             f"({floor_source}), outside {HEAD_HEIGHT_RANGE[0]}-{HEAD_HEIGHT_RANGE[1]} m: is the user sitting or "
             f"crouching, or is the floor elsewhere? give the floor height or the user's height")
-    scale = head_height / STANDING_HEAD_RATIO / rest_head_height(rest)
+    scale = _uniform_scale(rest, head_height, template_head_height)
 
     arm_span = _arm_span(times, pos, rot, speed, (head_i, left_i, right_i), rest * scale, window_seconds,
                          max_head_speed, residuals)
     try:
-        user_rest = scale_skeleton(rest, head_height, arm_span)
+        user_rest = scale_skeleton(rest, head_height, arm_span, template_head_height)
     except CalibrationError as exc:  # an implausible span
         raise CalibrationError(f"{source}: {exc}") from None
     if arm_span is not None:
@@ -722,6 +738,31 @@ _STAND_TRUNK_TILT_DEG = 10.0  # pelvis -> neck from vertical
 _STAND_FEET_LIFT = 0.03  # [m] toes and ankles within this of their height standing flat
 _STAND_PELVIS_FRACTION = 0.85  # pelvis above this share of its rest height above the sole
 _STAND_MIN_FRAMES = 10
+
+
+def true_body_scale(predictor, rest_joints: np.ndarray) -> float:
+    """``body_scale`` of a known skeleton (22,3): its rest head height over the predictor's training body's."""
+    return rest_head_height(rest_joints) / rest_head_height(predictor.training_rest_joints)
+
+
+def measure_standing_head_height(motions: Iterable["Motion"], seconds: float = 3.0) -> float:
+    """[m] median standing head height that :func:`calibrate` measures on the first ``seconds`` of each motion.
+
+    The training body's reference for ``body_scale`` (``Predictor.training_head_height``): measured
+    with the same estimator a user's log goes through, on the same world (z = 0) the network saw.
+    """
+    from .features import TrackerSignals
+
+    heights = []
+    for motion in motions:
+        clip = motion.slice(0, min(motion.num_frames, max(2, int(seconds * motion.fps))))
+        try:
+            heights.append(calibrate(TrackerSignals.from_motion(clip), clip.rest_joints, require_still=False).head_height)
+        except CalibrationError:  # never upright, or sitting: not a standing reference
+            continue
+    if not heights:
+        raise CalibrationError("no motion gives a standing head height")
+    return float(np.median(heights))
 
 
 def measure_head_ratios(motions: Iterable["Motion"]) -> np.ndarray:

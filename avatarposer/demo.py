@@ -123,7 +123,7 @@ def headset_log(motion: Motion, rate: float) -> TrackerSignals:
 def run_command(args: argparse.Namespace) -> int:
     import torch
 
-    from .calibration import Calibration
+    from .calibration import Calibration, true_body_scale
     from .metrics import markdown_table, sequence_metrics
     from .model import load_checkpoint
     from .pipeline import predict_from_trackers
@@ -177,7 +177,8 @@ def run_command(args: argparse.Namespace) -> int:
         gt_at_log = motion_at_times(gt, result.times)
         rows = {"tracker log alone (calibrated)": sequence_metrics(pred, gt_at_log)}
         if not args.no_reference:
-            true_skeleton = predictor.predict_motion(TrackerSignals.from_motion(gt), gt.rest_joints, ik=args.ik)
+            true_skeleton = predictor.predict_motion(TrackerSignals.from_motion(gt), gt.rest_joints, ik=args.ik,
+                                                     body_scale=true_body_scale(predictor, gt.rest_joints))
             rows["true skeleton, 60 Hz (reference)"] = sequence_metrics(true_skeleton, gt)
         summary["accuracy"] = rows
         print("\naccuracy against the ground truth:\n" + markdown_table(rows))

@@ -15,12 +15,14 @@ the root and ``trans`` are kept. Two methods:
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 
 from .fk import forward_kinematics
 from .rotations import axis_angle_to_matrix, matrix_to_axis_angle
-from .skeleton import PARENTS
+from .skeleton import NUM_JOINTS, PARENTS
 
 IK_METHODS = ("none", "fast", "adam")  # no refinement, analytic two-bone (default), the paper's 5 Adam steps
 
@@ -29,7 +31,7 @@ SPINE = (3, 6, 9)  # pelvis -> spine3, the collars' common ancestors
 ARM_JOINTS: tuple[int, ...] = SHOULDERS + ELBOWS  # the joints IK may change
 ADAM_STEPS, ADAM_LR = 5, 0.1  # the official ik_module's n_iter and learning_rate
 _EPS = 1e-6
-_NEXT, _PREV = [1, 2, 0], [2, 0, 1]  # cyclic index shifts for the cross product
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])  # cyclic index shifts for the cross product
 _FALLBACK_POLES = (np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0]))  # world down, then +x
 
 
@@ -63,6 +65,17 @@ def _norm(v: np.ndarray) -> np.ndarray:
     return np.sqrt((v * v).sum(-1, keepdims=True))
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(...,3) x2 -> (...,3) cross product ``a x b``."""
+    return a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT]
+
+
+# 3x3 matrices flattened row-major: the identity, and the skew matrix [v]x = v[_SKEW_INDEX] * _SKEW_SIGN.
+_EYE_FLAT = np.eye(3).ravel()
+_SKEW_INDEX = np.array([0, 2, 1, 2, 0, 0, 1, 0, 0])
+_SKEW_SIGN = np.array([0.0, -1.0, 1.0, 1.0, 0.0, -1.0, -1.0, 1.0, 0.0])
+
+
 def rotation_between(v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
     """(...,3) x2 -> (...,3,3) smallest rotation taking the direction of ``v1`` to that of ``v2``.
 
@@ -71,12 +84,11 @@ def rotation_between(v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
     """
     a = v1 / np.maximum(_norm(v1), _EPS)
     b = v2 / np.maximum(_norm(v2), _EPS)
-    v = a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT]  # cross product a x b
-    c = (a * b).sum(-1)[..., None, None]
-    skew = np.zeros((*v.shape, 3))
-    skew[..., [2, 0, 1], [1, 2, 0]] = v
-    skew[..., [1, 2, 0], [2, 0, 1]] = -v
-    return c * np.eye(3) + skew + v[..., :, None] * v[..., None, :] / np.maximum(1 + c, _EPS)
+    v = _cross(a, b)
+    c = (a * b).sum(-1, keepdims=True)
+    outer = (v[..., :, None] * v[..., None, :]).reshape(*c.shape[:-1], 9)
+    flat = c * _EYE_FLAT + v[..., _SKEW_INDEX] * _SKEW_SIGN + outer / np.maximum(1 + c, _EPS)
+    return flat.reshape(*v.shape, 3)
 
 
 def _perpendicular(v: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -84,53 +96,94 @@ def _perpendicular(v: np.ndarray, u: np.ndarray) -> np.ndarray:
     return v - (v * u).sum(-1, keepdims=True) * u
 
 
-def _arm_chain(local: np.ndarray, trans: np.ndarray, rest: np.ndarray):
-    """FK of the pelvis-to-wrist chains only: global collar, shoulder and elbow rotations
-    (T,2,3,3) and shoulder, elbow and wrist positions (T,2,3), arms ordered (left, right)."""
-    offsets = (rest - rest[[0, *PARENTS[1:]]])[..., None]
-    r, p = local[:, 0], rest[0] + trans
-    for j in SPINE:
-        p = p + (r @ offsets[j])[..., 0]
+def _pair(joints: tuple[int, int]) -> slice:
+    """The (left, right) joint pair as a slice (basic indexing is cheaper than a fancy index)."""
+    if joints[1] != joints[0] + 1:
+        raise AssertionError(f"joints {joints} are not consecutive")
+    return slice(joints[0], joints[1] + 1)
+
+
+_COLLARS, _SHOULDERS, _ELBOWS, _WRISTS = (_pair(j) for j in (COLLARS, SHOULDERS, ELBOWS, WRISTS))
+
+
+class _ArmSkeleton:
+    """Per-skeleton constants of the arm IK, computed once per rest pose (see :func:`_arm_skeleton`)."""
+
+    def __init__(self, rest: np.ndarray):
+        offsets = rest - rest[[0, *PARENTS[1:]]]  # (22,3) joint minus parent, body frame
+        self.root = rest[0]
+        self.spine = [(j, offsets[j]) for j in SPINE]
+        # (2,3,1) column offsets of the collars, shoulders, elbows and wrists from their parents.
+        self.collars, self.shoulders, self.elbows, self.wrists = (
+            offsets[joints][..., None] for joints in (_COLLARS, _SHOULDERS, _ELBOWS, _WRISTS))
+        self.upper = _norm(offsets[_ELBOWS])  # (2,1) shoulder -> elbow [m]
+        self.fore = _norm(offsets[_WRISTS])  # (2,1) elbow -> wrist [m]
+        self.min_reach = np.abs(self.upper - self.fore) + _EPS
+        self.max_reach = self.upper + self.fore - _EPS
+        self.law = self.upper ** 2 - self.fore ** 2  # law of cosines: cos = (law + reach^2) / (2 upper reach)
+        self.twice_upper = 2 * self.upper
+        self.poles = [np.broadcast_to(p, (2, 3)) for p in _FALLBACK_POLES]
+
+
+@functools.lru_cache(maxsize=32)
+def _cached_skeleton(rest_bytes: bytes) -> _ArmSkeleton:
+    return _ArmSkeleton(np.frombuffer(rest_bytes).reshape(NUM_JOINTS, 3))
+
+
+def _arm_skeleton(rest: np.ndarray) -> _ArmSkeleton:
+    """The :class:`_ArmSkeleton` of (22,3) ``rest``, cached by value (a stream reuses one skeleton)."""
+    return _cached_skeleton(np.ascontiguousarray(rest, dtype=np.float64).tobytes())
+
+
+def _arm_chain(local: np.ndarray, trans: np.ndarray, sk: _ArmSkeleton):
+    """FK of the pelvis-to-wrist chains only, arms ordered (left, right): global collar and shoulder
+    rotations (T,2,3,3), shoulder positions (T,2,3) and the upper-arm and forearm vectors (T,2,3)."""
+    r, p = local[:, 0], sk.root + trans
+    for j, offset in sk.spine:
+        p = p + r @ offset
         r = r @ local[:, j]
     r = r[:, None]
-    p = p[:, None] + (r @ offsets[list(COLLARS)])[..., 0]
-    r_collar = r @ local[:, COLLARS]
-    s = p + (r_collar @ offsets[list(SHOULDERS)])[..., 0]
-    r_shoulder = r_collar @ local[:, SHOULDERS]
-    e = s + (r_shoulder @ offsets[list(ELBOWS)])[..., 0]
-    r_elbow = r_shoulder @ local[:, ELBOWS]
-    w = e + (r_elbow @ offsets[list(WRISTS)])[..., 0]
-    return r_collar, r_shoulder, r_elbow, s, e, w
+    r_collar = r @ local[:, _COLLARS]
+    r_shoulder = r_collar @ local[:, _SHOULDERS]
+    s = p[:, None] + (r @ sk.collars + r_collar @ sk.shoulders)[..., 0]
+    upper_arm = (r_shoulder @ sk.elbows)[..., 0]
+    fore_arm = (r_shoulder @ (local[:, _ELBOWS] @ sk.wrists))[..., 0]
+    return r_collar, r_shoulder, s, upper_arm, fore_arm
 
 
 def two_bone_ik(local: np.ndarray, trans: np.ndarray, rest: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """numpy core of ``refine_arms(..., method='fast')``: same arguments as arrays, float64.
 
+    One implementation for a batch and for a single frame (T = 1, streaming): per-skeleton
+    constants are cached, and the per-frame work is a few dozen array operations.
+
     Returns (T,22,3,3) local rotations with joints 16-19 replaced.
     """
-    r_collar, r_shoulder, r_elbow, s, e, w = _arm_chain(local, trans, rest)
-    upper = np.linalg.norm(rest[list(ELBOWS)] - rest[list(SHOULDERS)], axis=-1)[:, None]  # (2,1)
-    fore = np.linalg.norm(rest[list(WRISTS)] - rest[list(ELBOWS)], axis=-1)[:, None]
+    sk = _arm_skeleton(rest)
+    r_collar, r_shoulder, s, upper_arm, fore_arm = _arm_chain(local, trans, sk)
     to_target = targets - s
     dist = _norm(to_target)
     u = to_target / np.maximum(dist, _EPS)
-    reach = np.clip(dist, np.abs(upper - fore) + _EPS, upper + fore - _EPS)
+    reach = np.minimum(np.maximum(dist, sk.min_reach), sk.max_reach)
     # Swivel plane: through the network's elbow; for a straight arm along u, fall back to down, then to +x.
-    n = _perpendicular(e - s, u)
-    for fallback in _FALLBACK_POLES:
-        alt = _perpendicular(np.broadcast_to(fallback, u.shape), u)
-        n = np.where(_norm(n) > 1e-4, n, alt)
-    n = n / _norm(n)
-    cos_a = (upper**2 - fore**2 + reach**2) / (2 * upper * reach)
-    sin_a = np.sqrt(np.maximum(1 - cos_a**2, 0))
-    new_e = s + upper * (cos_a * u + sin_a * n)
-    swing_upper = rotation_between(e - s, new_e - s)
-    swing_fore = rotation_between((swing_upper @ (w - e)[..., None])[..., 0], s + reach * u - new_e)
+    n = _perpendicular(upper_arm, u)
+    length = _norm(n)
+    for pole in sk.poles:
+        straight = length <= 1e-4
+        if not straight.any():  # the usual case: no arm is straight along u
+            break
+        n = np.where(straight, _perpendicular(pole, u), n)
+        length = _norm(n)
+    n = n / length
+    cos_a = (sk.law + reach * reach) / (sk.twice_upper * reach)
+    sin_a = np.sqrt(np.maximum(1 - cos_a * cos_a, 0))
+    new_upper_arm = sk.upper * (cos_a * u + sin_a * n)
+    swing_upper = rotation_between(upper_arm, new_upper_arm)
+    swing_fore = rotation_between((swing_upper @ fore_arm[..., None])[..., 0], reach * u - new_upper_arm)
     new_rs = swing_upper @ r_shoulder
-    new_re = swing_fore @ new_rs @ np.swapaxes(r_shoulder, -1, -2) @ r_elbow
     out = local.copy()
-    out[:, SHOULDERS] = np.swapaxes(r_collar, -1, -2) @ new_rs
-    out[:, ELBOWS] = np.swapaxes(new_rs, -1, -2) @ new_re
+    out[:, _SHOULDERS] = np.swapaxes(r_collar, -1, -2) @ new_rs
+    out[:, _ELBOWS] = np.swapaxes(new_rs, -1, -2) @ swing_fore @ new_rs @ local[:, _ELBOWS]
     return out
 
 

@@ -109,25 +109,25 @@ class KVCache:
 
 
 class _StepCache:
-    """Fixed-shape keys and values of one stream, for the exported one-frame step graph.
+    """Fixed-shape keys and values of one stream, one tensor per layer, for the exported step graph.
 
-    ``keys`` and ``values`` are (layers, heads, window-1, head_dim): the last
+    Each layer's keys and values are (1, heads, window-1, head_dim): the last
     ``window - 1`` frames, **newest last**; only the last ``length`` slots hold
-    frames (the others are masked out). :meth:`extend` has :class:`KVCache`'s
-    contract at batch 1 and one frame, so the network code is shared; the next
-    frame's cache is ``next_keys`` / ``next_values`` (the input shifted by one).
+    frames (the attention masks the others). :meth:`extend` has
+    :class:`KVCache`'s contract for one new frame, so the network code is
+    shared; the next frame's cache is ``next_keys`` / ``next_values``.
     """
 
-    def __init__(self, keys: torch.Tensor, values: torch.Tensor):
-        self.past_keys, self.past_values = keys, values
-        self.next_keys: list[torch.Tensor | None] = [None] * keys.shape[0]
-        self.next_values: list[torch.Tensor | None] = [None] * keys.shape[0]
+    def __init__(self, keys: list[torch.Tensor], values: list[torch.Tensor]):
+        self.past_keys, self.past_values = list(keys), list(values)
+        self.next_keys: list[torch.Tensor | None] = [None] * len(keys)
+        self.next_values: list[torch.Tensor | None] = [None] * len(keys)
 
     def extend(self, layer: int, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Past + new keys and values (1,H,window,Dh) for ``layer`` from the new frame's (1,H,1,Dh)."""
-        k = torch.cat([self.past_keys[layer][None], k], -2)
-        v = torch.cat([self.past_values[layer][None], v], -2)
-        self.next_keys[layer], self.next_values[layer] = k[0, :, 1:], v[0, :, 1:]
+        k = torch.cat([self.past_keys[layer], k], -2)
+        v = torch.cat([self.past_values[layer], v], -2)
+        self.next_keys[layer], self.next_values[layer] = k[:, :, 1:], v[:, :, 1:]
         return k, v
 
 
@@ -143,7 +143,7 @@ class _CausalBlock(nn.Module):
         self.norm2 = nn.LayerNorm(embed_dim)
         self.mlp = nn.Sequential(nn.Linear(embed_dim, ff_dim), nn.GELU(), nn.Linear(ff_dim, embed_dim))
 
-    def forward(self, x: torch.Tensor, attn_bias: torch.Tensor, cache: "KVCache | _StepCache | None", layer: int
+    def forward(self, x: torch.Tensor, attn_bias: torch.Tensor, cache: KVCache | _StepCache | None, layer: int
                 ) -> torch.Tensor:
         b, c, d = x.shape
         q, k, v = self.qkv(self.norm1(x)).view(b, c, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
@@ -181,9 +181,10 @@ def head_heading(features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, to
 
 def rotate_about_z(v: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
     """(...,N,3) vectors rotated by the angle with (...) ``cos``, ``sin`` about world z (elementwise, fp32-safe)."""
-    c, s = cos[..., None], sin[..., None]
-    x, y, z = v.unbind(-1)
-    return torch.stack([c * x - s * y, s * x + c * y, z], -1)
+    # Elementwise as [c x - s y, s x + c y, z] (the same floats), in few ops so the exported step graph stays small.
+    c, s = cos[..., None, None], sin[..., None, None]
+    return (v * torch.cat([c, c, torch.ones_like(c)], -1)
+            + v[..., [1, 0, 2]] * torch.cat([-s, s, torch.zeros_like(s)], -1))
 
 
 def canonicalize_features(features: torch.Tensor) -> torch.Tensor:
@@ -279,20 +280,22 @@ class CausalAvatarPoser(nn.Module):
         bias = self.attention_bias(0 if cache is None else cache.length, features.shape[1])
         return self._forward(features, bias, cache)
 
-    def step(self, rotations: torch.Tensor, positions: torch.Tensor, past_keys: torch.Tensor,
-             past_values: torch.Tensor, past_length: torch.Tensor
-             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One streaming frame with a fixed-shape cache (:class:`_StepCache`): the exported ONNX graph.
+    def step(self, rotations: torch.Tensor, positions: torch.Tensor, past_length: torch.Tensor,
+             past_keys: list[torch.Tensor], past_values: list[torch.Tensor]
+             ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor], list[torch.Tensor]]:
+        """One streaming frame with a fixed-shape cache: the graph that ``onnx_step.py`` exports.
 
         Args:
             rotations: (2,K,3,3) global tracker rotations of the previous and this frame.
             positions: (2,K,3) [m] world tracker positions of the previous and this frame.
-            past_keys, past_values: (layers, heads, window-1, head_dim) of earlier frames, newest last.
-            past_length: (1,) int64, frames held in the cache (0 .. window-1); zeros and 0 start a stream.
+            past_length: (1,) int64, frames held in the cache (0 .. window-1).
+            past_keys, past_values: per layer (1, heads, window-1, head_dim), earlier frames newest
+                last; only the last ``past_length`` slots are read. Zeros and 0 start a stream.
 
         Returns:
             local rotations (22,3,3) of this frame (root = global orientation, world frame), the
-            next keys and values (same shape as the inputs) and the next length (1,) int64.
+            next length (1,) int64 ``min(past_length + 1, window - 1)``, and the next keys and
+            values per layer (the inputs shifted by one frame, this frame's last).
         """
         if self.pelvis_decoder is not None:
             raise ValueError("the step graph does not support the pelvis-regression ablation")
@@ -302,8 +305,8 @@ class CausalAvatarPoser(nn.Module):
         empty = torch.arange(past + 1, device=past_length.device) < past - past_length  # slots not yet filled
         cache = _StepCache(past_keys, past_values)
         root, body, _ = self._forward(features, bias.masked_fill(empty, float("-inf")), cache)
-        return (pose_from_6d(root, body)[0, 0], torch.stack(cache.next_keys), torch.stack(cache.next_values),
-                torch.clamp(past_length + 1, max=past))
+        return (pose_from_6d(root, body)[0, 0], torch.clamp(past_length + 1, max=past),
+                cache.next_keys, cache.next_values)
 
     def _forward(self, features: torch.Tensor, bias: torch.Tensor, cache: KVCache | _StepCache | None
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -415,9 +418,10 @@ def load_checkpoint(path: str | Path = "default") -> "Predictor":
             ckpt, where = _read(Path(file)), str(file)
     else:
         ckpt, where = _read(Path(path)), str(path)
-    rest = ckpt.get("training_rest_joints")
+    rest, head = ckpt.get("training_rest_joints"), ckpt.get("training_head_height")
     return Predictor(model_from_checkpoint(ckpt, where), smoothing=ckpt.get("smoothing"),
-                     training_rest_joints=None if rest is None else np.asarray(rest, dtype=np.float64))
+                     training_rest_joints=None if rest is None else np.asarray(rest, dtype=np.float64),
+                     training_head_height=None if head is None else float(head))
 
 
 def load_official_state_dict(path: str | Path) -> AvatarPoser:
@@ -492,7 +496,7 @@ class Predictor:
     """Causal full-body prediction with a trained network (use :func:`load_checkpoint`)."""
 
     def __init__(self, model: nn.Module, chunk: int = 512, smoothing: np.ndarray | None = None,
-                 training_rest_joints: np.ndarray | None = None):
+                 training_rest_joints: np.ndarray | None = None, training_head_height: float | None = None):
         self.model = model.eval()
         self.chunk = chunk  # windows (faithful) or frames (causal) per forward pass
         self.pelvis_offsets: torch.Tensor | None = None  # set by predict() for a pelvis-regressing network
@@ -502,6 +506,9 @@ class Predictor:
         # the template that calibration scales to a user, and the size network inputs are scaled to.
         rest = NEUTRAL_REST_JOINTS if training_rest_joints is None else training_rest_joints
         self.training_rest_joints = np.array(rest, dtype=np.float64).reshape(NUM_JOINTS, 3)
+        # [m] the training clips' standing head height as calibration measures it (checkpoint key
+        # ``training_head_height``; ``calibration.measure_standing_head_height``): body_scale = user's / this.
+        self.training_head_height = training_head_height
 
     @property
     def name(self) -> str:

@@ -76,7 +76,8 @@ def predict_from_trackers(predictor: Predictor, signals: TrackerSignals, calibra
     """
     if calibration is None:
         calibration = calibrate(signals, predictor.training_rest_joints, require_still=False,
-                                source="measured from the log (automatic)")
+                                source="measured from the log (automatic)",
+                                template_head_height=predictor.training_head_height)
     signals = floor_relative(signals, calibration.floor_z)
     times = signals.frame_times()
     resampled = resample_tracker_signals(signals, DEFAULT_FPS)

@@ -29,6 +29,7 @@ import torch
 from torch.nn import functional as F
 
 from .atomic import atomic_path, write_text
+from .calibration import measure_standing_head_height
 from .features import TrackerSignals, tracker_features
 from .fk import forward_kinematics
 from .model import MODEL_NAMES, WINDOW, CausalAvatarPoser, build_model, canonicalize_features, checkpoint_state
@@ -139,7 +140,7 @@ class MotionWindows:
         self.window = window
         self.features, self.rot6d = torch.cat(features), torch.cat(rot6d)
         self.rest, self.clip, self.starts = torch.stack(rest), torch.cat(clip), torch.cat(starts)
-        self.num_clips, self.num_listed = len(rest), len(names)
+        self.num_clips, self.num_listed, self.names = len(rest), len(names), names
 
     def sample(self, batch_size: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Random windows: features (B,W,18K), target 6D (B,W,22,6), rest joints (B,22,3)."""
@@ -231,12 +232,15 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         canonical = canonicalize_features(data.features)
         model.set_normalization(canonical.mean(0), canonical.std(0))
     rows = _read_log(log_path, step) if resume else []
+    training_head_height = measure_standing_head_height(Motion.load(Path(config.data) / name) for name in
+                                                        data.names[:: max(1, len(data.names) // 400)])
     print(f"{config.model}: {sum(p.numel() for p in model.parameters()):,} parameters; "
           f"{len(data.features):,} frames in {data.num_clips} of {data.num_listed} train clips")
 
     def save() -> None:
         ckpt = {**checkpoint_state(model), "config": dataclasses.asdict(config), "step": step, "elapsed_s": elapsed,
                 "training_rest_joints": data.rest.median(0).values.double(),  # the training body (calibration template)
+                "training_head_height": training_head_height,
                 "optimizer": optimizer.state_dict(), "rng": {"sampler": generator.get_state(), "torch": torch.get_rng_state()}}
         with atomic_path(ckpt_path) as tmp:
             torch.save(ckpt, tmp)

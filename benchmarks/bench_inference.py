@@ -3,8 +3,12 @@
 Run: ``.venv/bin/python benchmarks/bench_inference.py [--quick]``. Prints medians, all
 measured in this run (weights are random: timing does not depend on them):
 
-* streaming latency per frame at batch 1 (``StreamingPoser.step``): network
-  (+ root placement) alone, and the arm IK ('fast' and the paper's 'adam') alone;
+* the causal network alone on one new frame at batch 1: torch (``forward`` with a
+  ``KVCache``), streaming's numpy ``CausalStep`` while it exists, and the exported
+  ONNX step graph run by onnxruntime on one thread (``OnnxStep``, fp32 and int8);
+* the arm IK alone on one frame ('fast' and the paper's 'adam');
+* ``StreamingPoser.step`` end to end (network, smoothing, root placement, fast IK) for
+  the faithful model and the default one, with each network step above;
 * offline throughput (``Predictor.predict`` on one long sequence), frames/s;
 * training step time at each model's preset batch (bfloat16 autocast as in
   ``train.py``), and per supervised frame.
@@ -25,9 +29,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from avatarposer.features import TrackerSignals, tracker_features
 from avatarposer.ik import refine_arms, two_bone_ik
-from avatarposer.model import Predictor, build_model
+from avatarposer.model import CausalAvatarPoser, Predictor, build_model
 from avatarposer.motion import Motion
+from avatarposer.onnx_step import OnnxStep
 from avatarposer.skeleton import NEUTRAL_REST_JOINTS
+import avatarposer.streaming as streaming
 from avatarposer.streaming import StreamingPoser
 from avatarposer.train import MotionWindows, TrainConfig, pose_loss
 from timing import median_seconds
@@ -44,17 +50,75 @@ def _signals(frames: int) -> TrackerSignals:
     return TrackerSignals.from_motion(Motion(poses, trans, NEUTRAL_REST_JOINTS, 60))
 
 
-def streaming_latency(name: str, signals: TrackerSignals, frames: int) -> float:
-    """Median seconds per ``step`` (network + root, no IK) after a full window of history."""
-    stream = StreamingPoser(Predictor(build_model(name)), NEUTRAL_REST_JOINTS, ik="none")
-    for t in range(60):
-        stream.step(signals.rotations[t], signals.positions[t])
-    frame = iter(range(60, 60 + frames))
+def interleaved_medians(functions: dict, repeats: int, rounds: int = 5) -> dict[str, float]:
+    """Median seconds per call of each function, measured in ``rounds`` interleaved rounds (so a
+    busy spell of the machine hits every function alike): the median of the rounds' medians."""
+    per_round = {name: [] for name in functions}
+    for _ in range(rounds):
+        for name, fn in functions.items():
+            per_round[name].append(median_seconds(fn, max(1, repeats // rounds)))
+    return {name: float(np.median(times)) for name, times in per_round.items()}
 
-    def step():
-        t = next(frame)
-        stream.step(signals.rotations[t], signals.positions[t])
-    return median_seconds(step, frames)
+
+def _frames(signals: TrackerSignals, start: int = 60):
+    """Endless (previous, rotations, positions) frames from ``start`` on, wrapping before the end."""
+    t = start
+    while True:
+        yield (signals.rotations[t - 1], signals.positions[t - 1]), signals.rotations[t], signals.positions[t]
+        t = t + 1 if t + 1 < len(signals.positions) else start
+
+
+def network_steps(model: CausalAvatarPoser) -> dict[str, object]:
+    """The one-frame network steps to time: callables ``(previous, rotations, positions)`` with ``reset()``."""
+    steps = {"onnxruntime fp32": OnnxStep(model, quantize="none"), "onnxruntime int8": OnnxStep(model, quantize="int8")}
+    if hasattr(streaming, "CausalStep"):  # the numpy copy, while streaming.py still has it
+        steps["numpy CausalStep"] = streaming.CausalStep(model)
+    return steps
+
+
+def network_latency(signals: TrackerSignals, repeats: int) -> dict[str, float]:
+    """Median seconds of the default network alone on one new frame after a full window of history."""
+    model = build_model("default").eval()
+    steps = network_steps(model)
+    features = tracker_features(torch.as_tensor(signals.rotations), torch.as_tensor(signals.positions)).float()
+    cache = model.new_cache()
+    with torch.inference_mode():
+        model(features[None, :59], cache)
+    rows = iter(range(59, len(features)))
+
+    @torch.inference_mode()
+    def torch_step():
+        t = next(rows, None)
+        model(features[None, t:t + 1] if t is not None else features[None, -1:], cache)
+
+    functions = {"torch (KVCache)": torch_step}
+    for name, step in steps.items():
+        frames = _frames(signals)
+        for _ in range(60):
+            step(*next(frames))
+        functions[name] = (lambda s, f: lambda: s(*next(f)))(step, frames)
+    return interleaved_medians(functions, repeats)
+
+
+def streaming_latency(signals: TrackerSignals, repeats: int) -> dict[str, float]:
+    """Median seconds per ``StreamingPoser.step`` (network, smoothing, root, fast IK) after a full window:
+    the faithful model, and the default model as streaming.py runs it and with each ONNX step."""
+    posers = {"faithful avatarposer": StreamingPoser(Predictor(build_model("avatarposer")), NEUTRAL_REST_JOINTS)}
+    default = Predictor(build_model("default"))
+    posers["default (streaming.py as is)"] = StreamingPoser(default, NEUTRAL_REST_JOINTS)
+    if not isinstance(getattr(posers["default (streaming.py as is)"], "_causal", None), OnnxStep):
+        for quantize in ("none", "int8"):  # until streaming.py runs OnnxStep itself
+            poser = StreamingPoser(default, NEUTRAL_REST_JOINTS)
+            poser._causal = OnnxStep(default.model, quantize=quantize)
+            posers[f"default + onnxruntime {'fp32' if quantize == 'none' else quantize}"] = poser
+    functions = {}
+    for name, poser in posers.items():
+        frames = _frames(signals)
+        for _ in range(60):
+            _, rotations, positions = next(frames)
+            poser.step(rotations, positions)
+        functions[name] = (lambda p, f: lambda: p.step(*next(f)[1:]))(poser, frames)
+    return interleaved_medians(functions, repeats)
 
 
 def ik_latency(signals: TrackerSignals, repeats: int) -> dict[str, float]:
@@ -96,19 +160,29 @@ def training_step(name: str, data_dir, repeats: int) -> tuple[float, int]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats (a smoke test)")
+    parser.add_argument("--latency-only", action="store_true", help="only the per-frame streaming latencies")
     args = parser.parse_args()
     torch.set_num_threads(1)
     repeats = 20 if args.quick else 200
     signals = _signals(60 + repeats + 1)
     print("torch threads: 1; medians over", repeats, "frames / repeats")
 
-    latency = {name: streaming_latency(name, signals, repeats) for name in MODELS}
+    network = network_latency(signals, repeats)
     ik = ik_latency(signals, repeats)
-    print("\nstreaming latency per frame, batch 1 [ms]")
-    for name in MODELS:
-        print(f"  {name:<12} network {1e3 * latency[name]:7.3f}   + fast IK = {1e3 * (latency[name] + ik['fast']):7.3f}")
-    print(f"  arm IK       fast {1e3 * ik['fast']:.3f}   adam (paper, 5 steps) {1e3 * ik['adam']:.3f}")
-    print(f"  ratio avatarposer / default network: {latency['avatarposer'] / latency['default']:.1f}x")
+    stream = streaming_latency(signals, repeats)
+    print("\ndefault network alone, one new frame at batch 1, 1 thread [ms]")
+    base = network.get("numpy CausalStep", network["torch (KVCache)"])
+    for name, seconds in network.items():
+        print(f"  {name:<28} {1e3 * seconds:7.3f}   ({seconds / base:.2f}x of "
+              f"{'numpy CausalStep' if 'numpy CausalStep' in network else 'torch'})")
+    print(f"\narm IK alone, one frame [ms]: fast {1e3 * ik['fast']:.3f}   adam (paper, 5 steps) {1e3 * ik['adam']:.3f}")
+    print("\nStreamingPoser.step end to end (network + smoothing + root + fast IK), 1 thread [ms]")
+    faithful = stream["faithful avatarposer"]
+    for name, seconds in stream.items():
+        print(f"  {name:<34} {1e3 * seconds:7.3f}   (faithful / this: {faithful / seconds:5.1f}x)")
+    print("  target: <= 0.300 ms per frame (p50); these are medians of interleaved rounds")
+    if args.latency_only:
+        return
 
     long = _signals(600 if args.quick else 3000)
     features = tracker_features(torch.as_tensor(long.rotations), torch.as_tensor(long.positions)).float()

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from avatarposer.calibration import true_body_scale
 from avatarposer.demo import headset_log
 from avatarposer.features import TrackerSignals, load_tracker_log, save_tracker_log
 from avatarposer.metrics import sequence_metrics
@@ -58,7 +59,8 @@ with tempfile.TemporaryDirectory() as tmp:
             result = predict_from_trackers(predictor, load_tracker_log(log))
             gt_at_log = motion_at_times(gt, result.times)
             tracker_only = sequence_metrics(result.motion, gt_at_log)
-            true = predictor.predict_motion(TrackerSignals.from_motion(gt), gt.rest_joints)
+            true = predictor.predict_motion(TrackerSignals.from_motion(gt), gt.rest_joints,
+                                            body_scale=true_body_scale(predictor, gt.rest_joints))
             reference = sequence_metrics(true, gt)
             toes = result.motion.forward_kinematics()[0][:, [10, 11], 2]
             toes_gt = gt_at_log.forward_kinematics()[0][:, [10, 11], 2]

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from avatarposer.fk import forward_kinematics
-from avatarposer.ik import ARM_JOINTS, refine_arms, rotation_between
+from avatarposer.ik import ARM_JOINTS, ELBOWS, SHOULDERS, refine_arms, rotation_between, two_bone_ik
 from avatarposer.rotations import axis_angle_to_matrix
 from avatarposer.skeleton import NEUTRAL_REST_JOINTS
 
@@ -86,3 +86,49 @@ def test_rotation_between_is_the_smallest_rotation():
     np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-12)
     axis = np.cross(a, b)
     np.testing.assert_allclose((r @ axis[..., None])[..., 0], axis, atol=1e-12)  # rotates about a x b only
+
+
+def test_fast_ik_of_one_frame_equals_its_row_of_the_batch():
+    # Streaming calls two_bone_ik frame by frame (T = 1); offline prediction calls it on the whole motion.
+    local, trans = (x.numpy() for x in _poses(frames=32, seed=6))
+    rng = np.random.default_rng(6)
+    targets = _wrists(torch.as_tensor(local), torch.as_tensor(trans)).numpy() + 0.1 * rng.standard_normal((32, 2, 3))
+    shoulders = forward_kinematics(torch.as_tensor(local[3:4]), torch.as_tensor(trans[3:4]), REST)[0][0, [16, 17]]
+    targets[3] = shoulders.numpy() + 5.0  # out of reach
+    rest = NEUTRAL_REST_JOINTS
+    batch = two_bone_ik(local, trans, rest, targets)
+    for t in range(32):
+        np.testing.assert_array_equal(two_bone_ik(local[t:t + 1], trans[t:t + 1], rest, targets[t:t + 1])[0], batch[t])
+    assert not np.array_equal(batch[:, list(ARM_JOINTS)], local[:, list(ARM_JOINTS)])  # the arms did move
+
+
+def test_fast_ik_follows_the_skeleton_it_is_given():
+    # Per-skeleton constants are cached by value: a second skeleton must not reuse the first one's.
+    local, trans = (x.numpy() for x in _poses(frames=4, seed=7))
+    tall = NEUTRAL_REST_JOINTS * 1.2
+    for rest in (NEUTRAL_REST_JOINTS, tall, NEUTRAL_REST_JOINTS):
+        rest_t = torch.as_tensor(rest)
+        other, _ = _poses(frames=4, seed=8)
+        pose = torch.as_tensor(local).clone()
+        pose[:, list(ARM_JOINTS)] = other[:, list(ARM_JOINTS)]
+        targets = forward_kinematics(pose, torch.as_tensor(trans), rest_t)[0][:, [20, 21]]
+        out = two_bone_ik(local, trans, rest, targets.numpy())
+        reached = forward_kinematics(torch.as_tensor(out), torch.as_tensor(trans), rest_t)[0][:, [20, 21]]
+        assert (reached - targets).norm(dim=-1).max() < 1e-6
+
+
+def test_fast_ik_bends_an_arm_whose_elbow_lies_on_the_target_line_downwards():
+    # The network's elbow lies on the shoulder-target line: the swivel plane falls back to world down.
+    local, trans = _poses(frames=3, seed=9)
+    pos = forward_kinematics(local, trans, REST)[0]
+    shoulders, elbows = pos[:, list(SHOULDERS)], pos[:, list(ELBOWS)]
+    line = torch.nn.functional.normalize(elbows - shoulders, dim=-1)
+    targets = shoulders + 0.4 * line  # along the upper arm, within reach
+    out = refine_arms(local, trans, REST, targets, "fast")
+    assert torch.isfinite(out).all()
+    assert (_wrists(out, trans) - targets).norm(dim=-1).max() < 1e-6
+    bent = forward_kinematics(out, trans, REST)[0][:, list(ELBOWS)] - shoulders
+    off_line = bent - (bent * line).sum(-1, keepdim=True) * line
+    down = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
+    perpendicular_down = torch.nn.functional.normalize(down - (down * line).sum(-1, keepdim=True) * line, dim=-1)
+    torch.testing.assert_close(torch.nn.functional.normalize(off_line, dim=-1), perpendicular_down, rtol=0, atol=1e-6)
