@@ -1,0 +1,165 @@
+"""``avatarposer live serve`` (the websockets server) and ``avatarposer live replay`` (a real-time log client)."""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    from ..live import server, vmc
+
+    sub = parser.add_subparsers(dest="live_command", required=True, metavar="{serve,replay}")
+    serve = sub.add_parser("serve", help="serve protocol v1 on a websocket (docs/live.md)",
+                           description="Live full-body poses for headsets: protocol v1 JSON messages over a "
+                                       "websocket, one stream per connection.")
+    serve.add_argument("--host", default=server.DEFAULT_HOST,
+                       help=f"address to listen on (default {server.DEFAULT_HOST}; others need --allow-remote)")
+    serve.add_argument("--port", type=int, default=server.DEFAULT_PORT, help=f"port (default {server.DEFAULT_PORT})")
+    serve.add_argument("--calibration", type=Path, metavar="ME.json",
+                       help="a calibration from `avatarposer calibrate`; without one each stream calibrates "
+                            "itself from its first seconds")
+    serve.add_argument("--vmc", metavar="HOST:PORT",
+                       help=f"also send every pose in the VMC protocol (OSC/UDP), e.g. 127.0.0.1:{vmc.DEFAULT_PORT}")
+    serve.add_argument("--allow-remote", action="store_true",
+                       help="allow a non-loopback --host (protocol v1 has no authentication)")
+    serve.add_argument("--checkpoint", default="default", help="model checkpoint (default: the shipped model)")
+    serve.add_argument("--ik", choices=("fast", "none"), default="fast", help="arm IK onto the controllers")
+    serve.add_argument("--threads", type=int, default=server.DEFAULT_THREADS,
+                       help=f"threads running the network for all connections (default {server.DEFAULT_THREADS}; "
+                            "0: on the event loop itself)")
+    serve.add_argument("--view", action="store_true", help="also show the avatar live in the browser (viser)")
+    serve.add_argument("--view-port", type=int, default=8080, help="port of the browser view (default 8080)")
+
+    replay = sub.add_parser("replay", help="pace a tracker log through a server in real time and measure it",
+                            description="Send a tracker log to a live server at its timestamps; report the round "
+                                        "trip (p50/p99/max), dropped frames and, with a reference, the MPJPE.")
+    replay.add_argument("log", type=Path, help="tracker log (.csv or .npz; NaN values are sent as lost trackers)")
+    replay.add_argument("--rate", type=float, help="resample the log to this rate [Hz] first (e.g. 90)")
+    replay.add_argument("--url", help="server, e.g. ws://127.0.0.1:8765 (default: start one in this process "
+                                      "on a free port)")
+    replay.add_argument("--reference", type=Path, metavar="GT.npz", help="ground-truth motion for MPJPE")
+    replay.add_argument("--convention", default="world", help="client convention: world, openxr, webxr, openvr, unity")
+    replay.add_argument("--device", default="generic", help="device family of the default offsets (device conventions)")
+    replay.add_argument("--checkpoint", default="default", help="model of the in-process server (without --url)")
+    replay.add_argument("--calibration", type=Path, metavar="ME.json", help="calibration of the in-process server")
+    replay.add_argument("--json", type=Path, metavar="OUT.json", help="also write the report as JSON")
+
+
+def _load_calibration(path: Path | None):
+    if path is None:
+        return None
+    from ..calibration import Calibration
+
+    return Calibration.load(path)
+
+
+def _view_listener(port: int):
+    """A ``server.PoseListener`` drawing into ``avatarposer.view.LiveView``, and the view (to close)."""
+    from .. import view
+    from ..rotations import quaternion_to_matrix_np
+
+    live = view.LiveView(port=port)
+
+    def listener(client, joints, positions, quaternions, status) -> None:
+        q = np.where(np.isfinite(quaternions).all(-1, keepdims=True) & (np.abs(quaternions).sum(-1, keepdims=True) > 0),
+                     quaternions, [1.0, 0.0, 0.0, 0.0])
+        rotations = quaternion_to_matrix_np(q)
+        rotations[~np.isfinite(positions).all(-1)] = np.nan  # LiveView hides a tracker with NaN
+        live.update(joints, positions, rotations, status=status)
+
+    return listener, live
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import torch
+
+    from ..live.server import LiveServer, check_host
+    from ..live.vmc import VmcSender, parse_vmc_address
+    from ..model import load_checkpoint
+
+    check_host(args.host, args.allow_remote)  # before loading anything
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("websockets").setLevel(logging.WARNING)
+    vmc_address = parse_vmc_address(args.vmc) if args.vmc else None
+    torch.set_num_threads(1)  # batch-1 steps: one thread each is fastest, and leaves cores to the other connections
+    calibration = _load_calibration(args.calibration)
+    predictor = load_checkpoint(args.checkpoint)
+    listeners, closers = [], []
+    if args.view:
+        listener, live = _view_listener(args.view_port)
+        listeners.append(listener)
+        closers.append(live.close)
+        print(f"browser view: {live.url}")
+    sender = VmcSender(*vmc_address) if vmc_address else None
+    if sender is not None:
+        closers.append(sender.close)
+    server = LiveServer(predictor, host=args.host, port=args.port, calibration=calibration, vmc=sender,
+                        allow_remote=args.allow_remote, ik=args.ik, threads=args.threads, listeners=tuple(listeners))
+
+    async def main() -> None:
+        await server.start()
+        print(f"avatarposer live: protocol v1 on {server.url} ({predictor.name} model, "
+              f"{'calibration ' + str(args.calibration) if calibration else 'auto-calibration'}"
+              f"{', VMC to %s:%d' % vmc_address if vmc_address else ''}); Ctrl-C stops", flush=True)
+        try:
+            await server.serve_forever()
+        finally:
+            await server.aclose()
+
+    try:
+        asyncio.run(main())
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for close in closers:
+            close()
+    return 0
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from ..atomic import write_text
+    from ..live.replay import replay_log
+
+    predictor = calibration = None
+    if args.url is None:
+        import torch
+
+        from ..model import load_checkpoint
+
+        torch.set_num_threads(1)
+        predictor = load_checkpoint(args.checkpoint)
+        calibration = _load_calibration(args.calibration)
+    try:
+        report = replay_log(args.log, url=args.url, rate=args.rate, reference=args.reference,
+                            convention=args.convention, device=args.device, predictor=predictor,
+                            calibration=calibration)
+    except OSError as exc:  # refused, unreachable, timed out: one line, no traceback
+        print(f"avatarposer live replay: error: cannot stream to {args.url or 'the in-process server'}: {exc}",
+              file=sys.stderr)
+        return 2
+    print(report.summary())
+    if args.json:
+        def finite(v):
+            return None if v is None or not math.isfinite(v) else round(float(v), 4)
+
+        out = {k: v for k, v in vars(report).items() if k not in ("latency_ms", "metrics", "mpjpe_cm")}
+        out.update(p50_ms=finite(report.p50_ms), p99_ms=finite(report.p99_ms), max_ms=finite(report.max_ms),
+                   mpjpe_cm=finite(report.mpjpe_cm), metrics={k: finite(v) for k, v in report.metrics.items()},
+                   latency_ms=[finite(v) for v in report.latency_ms])
+        write_text(args.json, json.dumps(out, indent=1, allow_nan=False) + "\n")
+        print(f"wrote {args.json}")
+    return 0 if report.missing == 0 else 1
+
+
+def run_command(args: argparse.Namespace) -> int:
+    if args.live_command == "serve":
+        return _serve(args)
+    return _replay(args)
+
