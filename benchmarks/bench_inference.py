@@ -1,7 +1,9 @@
 """Latency and throughput of the faithful AvatarPoser vs the default causal model, on 1 CPU thread.
 
-Run: ``.venv/bin/python benchmarks/bench_inference.py [--quick]``. Prints medians, all
-measured in this run (weights are random: timing does not depend on them):
+Run: ``.venv/bin/python benchmarks/bench_inference.py [--quick] [--latency-only]``. Prints
+medians, all measured in this run (weights are random, as timing does not depend on them, except
+for ``StreamingPoser.step`` of the default model: the shipped checkpoint, whose output smoothing
+is part of the step):
 
 * the causal network alone on one new frame at batch 1: torch (``forward`` with a
   ``KVCache``), streaming's numpy ``CausalStep`` while it exists, and the exported
@@ -29,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from avatarposer.features import TrackerSignals, tracker_features
 from avatarposer.ik import refine_arms, two_bone_ik
-from avatarposer.model import CausalAvatarPoser, Predictor, build_model
+from avatarposer.model import CausalAvatarPoser, Predictor, build_model, load_checkpoint
 from avatarposer.motion import Motion
 from avatarposer.onnx_step import OnnxStep
 from avatarposer.skeleton import NEUTRAL_REST_JOINTS
@@ -70,7 +72,8 @@ def _frames(signals: TrackerSignals, start: int = 60):
 
 def network_steps(model: CausalAvatarPoser) -> dict[str, object]:
     """The one-frame network steps to time: callables ``(previous, rotations, positions)`` with ``reset()``."""
-    steps = {"onnxruntime fp32": OnnxStep(model, quantize="none"), "onnxruntime int8": OnnxStep(model, quantize="int8")}
+    steps = {"onnxruntime fp32": OnnxStep(model, quantize="none"),
+             "onnxruntime int8": OnnxStep(model, quantize="int8")}
     if hasattr(streaming, "CausalStep"):  # the numpy copy, while streaming.py still has it
         steps["numpy CausalStep"] = streaming.CausalStep(model)
     return steps
@@ -102,9 +105,10 @@ def network_latency(signals: TrackerSignals, repeats: int) -> dict[str, float]:
 
 def streaming_latency(signals: TrackerSignals, repeats: int) -> dict[str, float]:
     """Median seconds per ``StreamingPoser.step`` (network, smoothing, root, fast IK) after a full window:
-    the faithful model, and the default model as streaming.py runs it and with each ONNX step."""
+    the faithful model, and the shipped default model (with its output smoothing) as streaming.py runs
+    it and with each ONNX step."""
     posers = {"faithful avatarposer": StreamingPoser(Predictor(build_model("avatarposer")), NEUTRAL_REST_JOINTS)}
-    default = Predictor(build_model("default"))
+    default = load_checkpoint("default")
     posers["default (streaming.py as is)"] = StreamingPoser(default, NEUTRAL_REST_JOINTS)
     if not isinstance(getattr(posers["default (streaming.py as is)"], "_causal", None), OnnxStep):
         for quantize in ("none", "int8"):  # until streaming.py runs OnnxStep itself

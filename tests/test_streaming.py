@@ -44,7 +44,7 @@ def _predictor(name: str) -> Predictor:
 def test_streaming_equals_offline_prediction(name, ik):
     predictor, signals = _predictor(name), _signals()
     offline = predictor.predict_motion(signals, NEUTRAL_REST_JOINTS, ik=ik)
-    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, ik=ik)
+    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, ik=ik, quantize="none")
     assert stream.step(signals.rotations[0], signals.positions[0]) is None  # the first frame only primes
     for t in range(1, len(signals.positions)):
         local, trans = stream.step(signals.rotations[t], signals.positions[t])
@@ -58,14 +58,14 @@ def test_four_input_streaming_equals_offline_prediction(name):
     predictor = Predictor(build_model(name, 4, embed_dim=32, num_heads=4, ff_dim=64))
     signals = TrackerSignals.from_motion(_motion(50), 4)
     offline = predictor.predict_motion(signals, NEUTRAL_REST_JOINTS)
-    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS)
+    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none")
     out = [stream.step(r, p) for r, p in zip(signals.rotations, signals.positions)]
     np.testing.assert_allclose(np.stack([o[0] for o in out[1:]]), offline.local_rotmats()[1:], atol=2e-4)
 
 
 def test_reset_starts_a_new_stream():
     predictor, signals = _predictor("default"), _signals(30)
-    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS)
+    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none")
     first = [stream.step(r, p) for r, p in zip(signals.rotations[:10], signals.positions[:10])]
     stream.reset()
     again = [stream.step(r, p) for r, p in zip(signals.rotations[:10], signals.positions[:10])]
@@ -79,7 +79,7 @@ def test_streaming_rejects_bad_input():
         StreamingPoser(predictor, NEUTRAL_REST_JOINTS, ik="adam")
     with pytest.raises(ValueError, match=r"rest_joints must have shape \(22, 3\)"):
         StreamingPoser(predictor, np.zeros((24, 3)))
-    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS)
+    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none")
     with pytest.raises(ValueError, match=r"3-input model needs rotations \(3, 3, 3\)"):
         stream.step(np.zeros((4, 3, 3)), np.zeros((4, 3)))
 
@@ -91,7 +91,7 @@ def test_streaming_with_output_smoothing_equals_offline_prediction():
     predictor.smoothing = smoothing_alpha(0.3, 0.6)
     signals = _signals()
     offline = predictor.predict_motion(signals, NEUTRAL_REST_JOINTS, ik="fast")
-    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, ik="fast")
+    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, ik="fast", quantize="none")
     outputs = [stream.step(r, p) for r, p in zip(signals.rotations, signals.positions)]
     local = np.stack([o[0] for o in outputs[1:]])
     assert np.abs(local - offline.local_rotmats()[1:]).max() < 1e-4
@@ -127,9 +127,9 @@ def _push_all(stream, times, pos, quat, lost=None):
 def test_push_clean_stream_is_ok_and_matches_step():
     predictor = _predictor("default")
     times, pos, quat = _device_frames(130)
-    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, quat)
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none"), times, pos, quat)
     assert out[0].status == "reset" and all(o.status == "ok" for o in out[1:]), [o.message for o in out if o.status != "ok"]
-    stepper = StreamingPoser(predictor, NEUTRAL_REST_JOINTS)
+    stepper = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none")
     from avatarposer.rotations import quaternion_to_matrix_np
 
     stepped = [stepper.step(quaternion_to_matrix_np(q), p) for q, p in zip(quat, pos)]
@@ -144,9 +144,9 @@ def test_push_clean_stream_is_ok_and_matches_step():
 def test_push_any_rate_gives_the_60hz_pose(fps):
     predictor = _predictor("default")
     t60, p60, q60 = _device_frames(120)
-    ref = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), t60, p60, q60)
+    ref = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none"), t60, p60, q60)
     times, pos, quat = _device_frames(int(2 * fps), fps)
-    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, quat)
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none"), times, pos, quat)
     assert all(o.status == "ok" for o in out[1:])
     # Compare at the shared timestamps (multiples of the slower grid), after the context filled.
     for o in out[len(out) // 2:]:
@@ -159,12 +159,12 @@ def test_push_any_rate_gives_the_60hz_pose(fps):
 def test_push_nan_and_zero_quaternion_frames_never_poison_the_stream():
     predictor = _predictor("default")
     times, pos, quat = _device_frames(80)
-    clean = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, quat)
+    clean = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none"), times, pos, quat)
     bad_pos, bad_quat = pos.copy(), quat.copy()
     bad_pos[30, 1] = np.nan
     bad_quat[40, 0] = 0.0
     bad_quat[50, 2] = np.nan
-    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, bad_pos, bad_quat)
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none"), times, bad_pos, bad_quat)
     for o in out:
         assert o.status in STATUSES and np.isfinite(o.local_rotmats).all() and np.isfinite(o.trans).all()
     assert out[30].status == "degraded" and "carried" in out[30].message  # a wrist missing briefly: carried
@@ -180,8 +180,8 @@ def test_push_non_unit_quaternion_is_normalised_and_flagged():
     times, pos, quat = _device_frames(20)
     scaled = quat.copy()
     scaled[10] *= 1.7
-    a = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, quat)
-    b = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, scaled)
+    a = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none"), times, pos, quat)
+    b = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none"), times, pos, scaled)
     assert b[10].status == "degraded" and "norm 1.7" in b[10].message
     np.testing.assert_allclose(b[10].local_rotmats, a[10].local_rotmats, atol=1e-9)
 
@@ -192,7 +192,7 @@ def test_push_jump_is_held_then_resets_after_the_hold_time():
     jumped = pos.copy()
     jumped[40, 2] += 10.0  # one frame: a glitch
     jumped[60:, 1] += 10.0  # from frame 60 on: the left controller re-tracked 10 m away
-    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, jumped, quat)
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none"), times, jumped, quat)
     assert out[40].status == "lost" and "jumped" in out[40].message
     np.testing.assert_array_equal(out[40].trans, out[39].trans)
     assert out[41].status == "ok"
@@ -212,7 +212,7 @@ def test_push_recentre_resets_and_follows_the_new_frame():
     moved_pos[45:] = turn.apply(pos[45:].reshape(-1, 3)).reshape(-1, 3, 3) + [2.0, -1.0, 0.0]
     wxyz = (turn * Rotation.from_quat(np.roll(quat[45:].reshape(-1, 4), -1, -1))).as_quat()
     moved_quat[45:] = np.roll(wxyz, 1, -1).reshape(-1, 3, 4)
-    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, moved_pos, moved_quat)
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none"), times, moved_pos, moved_quat)
     assert out[45].status == "reset" and "recentre" in out[45].message
     assert all(o.status == "ok" for o in out[46:])
     # The avatar follows: its head ends where the head tracker is.
@@ -228,11 +228,11 @@ def test_push_gaps_and_time_going_back():
     times = times.copy()
     times[40:] += 0.2  # a 217 ms gap: degraded
     times[70:] += 0.8  # a long gap: reset
-    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, quat)
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none"), times, pos, quat)
     assert out[40].status == "degraded" and "gap of 217 ms" in out[40].message
     assert out[41].status == "ok"
     assert out[70].status == "reset" and "gap" in out[70].message
-    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS)
+    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none")
     a = stream.push(pos[0], quat[0], 1.0)
     b = stream.push(pos[1], quat[1], 0.9)
     assert b.status == "degraded" and "did not increase" in b.message
@@ -245,7 +245,7 @@ def test_push_head_lost_holds_up_to_half_a_second_then_restarts():
     lost = np.zeros((120, 3), bool)
     lost[30:40, 0] = True  # 167 ms: held, then the stream goes on
     lost[60:100, 0] = True  # 667 ms: held, then a restart
-    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS), times, pos, quat, lost)
+    out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none"), times, pos, quat, lost)
     assert all(o.status == "lost" for o in out[30:40]) and all(o.status == "lost" for o in out[60:100])
     np.testing.assert_array_equal(out[99].local_rotmats, out[59].local_rotmats)
     assert out[40].status == "degraded" and "gap" in out[40].message  # back after 167 ms: velocities restart
@@ -257,7 +257,7 @@ def test_push_outputs_are_always_finite_on_garbage():
     from hypothesis.extra.numpy import arrays
 
     predictor = _predictor("default")
-    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS)
+    stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none")
     floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
     clock = iter(np.arange(10_000) / 90)
 
@@ -272,7 +272,7 @@ def test_push_outputs_are_always_finite_on_garbage():
 
 
 def test_push_rejects_wrong_shapes():
-    stream = StreamingPoser(_predictor("default"), NEUTRAL_REST_JOINTS)
+    stream = StreamingPoser(_predictor("default"), NEUTRAL_REST_JOINTS, quantize="none")
     with pytest.raises(ValueError, match=r"positions \(3, 3\) and quaternions \(3, 4\)"):
         stream.push(np.zeros((2, 3)), np.zeros((3, 4)))
 
@@ -281,7 +281,18 @@ def test_body_scale_feeds_the_network_the_training_size():
     """A user twice the size, on a skeleton twice the size, with body_scale 2: the same rotations."""
     predictor = _predictor("default")
     times, pos, quat = _device_frames(50)
-    a = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, ik="none"), times, pos, quat)
-    b = _push_all(StreamingPoser(predictor, 2 * NEUTRAL_REST_JOINTS, ik="none", body_scale=2.0), times, 2 * pos, quat)
+    a = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, ik="none", quantize="none"), times, pos, quat)
+    b = _push_all(StreamingPoser(predictor, 2 * NEUTRAL_REST_JOINTS, ik="none", body_scale=2.0, quantize="none"), times, 2 * pos, quat)
     np.testing.assert_allclose(b[-1].local_rotmats, a[-1].local_rotmats, atol=1e-5)
     np.testing.assert_allclose(b[-1].trans + 2 * NEUTRAL_REST_JOINTS[0], 2 * (a[-1].trans + NEUTRAL_REST_JOINTS[0]), atol=1e-5)
+
+
+def test_shipped_model_streams_int8_close_to_fp32():
+    """The default int8 ONNX step follows the fp32 one on the shipped model (held-out MPJPE +0.001 cm)."""
+    from avatarposer.model import load_checkpoint
+
+    predictor = load_checkpoint("default")
+    times, pos, quat = _device_frames(90)
+    a = _push_all(StreamingPoser(predictor, predictor.training_rest_joints, quantize="none"), times, pos, quat)
+    b = _push_all(StreamingPoser(predictor, predictor.training_rest_joints), times, pos, quat)
+    assert max(np.abs(x.local_rotmats - y.local_rotmats).max() for x, y in zip(a, b)) < 0.05
