@@ -6,7 +6,7 @@ clients are :func:`avatarposer.live.replay.replay_frames` tasks on one event loo
 in this process, each pacing a 90 Hz synthetic walk in real time. Round trip =
 a frame's send to its ``pose`` reply. Run on an otherwise idle machine:
 
-    .venv/bin/python benchmarks/bench_live.py [--seconds 10] [--threads 2]
+    .venv/bin/python benchmarks/bench_live.py [--seconds 10] [--threads 2] [--workers 1]
 """
 from __future__ import annotations
 
@@ -38,8 +38,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start_server(port: int, threads: int) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "avatarposer.cli", "live", "serve", "--port", str(port), "--threads", str(threads)]
+def _start_server(port: int, threads: int, workers: int) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "avatarposer.cli", "live", "serve", "--port", str(port), "--threads", str(threads),
+           "--workers", str(workers)]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env={**os.environ, "OMP_NUM_THREADS": "1"})
     deadline = time.monotonic() + 120
@@ -65,11 +66,13 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="stream length per client [s]")
     parser.add_argument("--threads", type=int, default=2, help="the server's network threads")
+    parser.add_argument("--workers", type=int, default=2, help="server processes sharing the port (default 2: one per core)")
     args = parser.parse_args()
     port = _free_port()
-    server = _start_server(port, args.threads)
+    server = _start_server(port, args.threads, args.workers)
     url = f"ws://127.0.0.1:{port}"
-    print(f"live server {url} (shipped model, --threads {args.threads}); {os.cpu_count()} cores; "
+    print(f"live server {url} (shipped model, --threads {args.threads}, --workers {args.workers}); "
+          f"{os.cpu_count()} cores; "
           f"clients at {RATE:g} Hz for {args.seconds:g} s")
     try:
         asyncio.run(_clients(url, 1, 2.0))  # warm-up

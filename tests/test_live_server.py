@@ -602,3 +602,48 @@ def test_serve_command_runs_with_a_calibration_file_and_vmc(tmp_path, predictor)
         out, _ = proc.communicate(timeout=30)
         receiver.close()
     assert "protocol v1 on ws://127.0.0.1" in out and "calibration" in out
+
+
+def test_serve_workers_share_the_port_and_stop_together():
+    """``--workers 2``: two server processes on one port (SO_REUSEPORT); every client is served;
+    SIGTERM to the parent stops both."""
+    import os
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "avatarposer.cli", "live", "serve", "--port", str(port),
+                             "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ), start_new_session=True)
+    try:
+        deadline = time.monotonic() + 180
+        while True:  # both workers print their banner once they listen
+            assert proc.poll() is None
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+                break
+            except OSError:
+                assert time.monotonic() < deadline, "the server did not start"
+                time.sleep(0.2)
+        time.sleep(3.0)  # the second worker may bind a moment later
+        times, pos, quat = _walk_frames(0.1)
+
+        async def scenario(c):
+            await c.hello()
+            return await c.pose(0, times[0], pos[0], quat[0])
+
+        replies = [_run(f"ws://127.0.0.1:{port}", scenario) for _ in range(6)]
+        assert all(_finite(r) for r in replies)
+        workers = subprocess.run(["pgrep", "-s", str(os.getpgid(proc.pid)), "-f", "live serve"],
+                                 capture_output=True, text=True).stdout.split()
+        assert len(workers) == 2, workers
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=60)
+    time.sleep(1.0)
+    left = subprocess.run(["pgrep", "-f", f"live serve --port {port}"], capture_output=True, text=True).stdout.split()
+    assert left == [], f"workers left running: {left}\n{out}"

@@ -34,6 +34,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     serve.add_argument("--threads", type=int, default=server.DEFAULT_THREADS,
                        help=f"threads running the network for all connections (default {server.DEFAULT_THREADS}; "
                             "0: on the event loop itself)")
+    serve.add_argument("--workers", type=int, default=1, help="server processes sharing the port (SO_REUSEPORT); "
+                       "each connection stays in one; use one per core for many clients (default 1)")
+    serve.add_argument("--reuse-port", action="store_true", help=argparse.SUPPRESS)  # set on --workers' children
     serve.add_argument("--view", action="store_true", help="also show the avatar live in the browser (viser)")
     serve.add_argument("--view-port", type=int, default=8080, help="port of the browser view (default 8080)")
 
@@ -85,6 +88,19 @@ def _serve(args: argparse.Namespace) -> int:
     from ..model import load_checkpoint
 
     check_host(args.host, args.allow_remote)  # before loading anything
+    if args.workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {args.workers}")
+    if args.workers > 1 and args.view:
+        raise ValueError("--view needs a single server process (--workers 1): each worker has its own connections")
+    if args.workers > 1 and args.port == 0:
+        raise ValueError("--workers needs a fixed --port (the workers share it)")
+    import signal
+
+    def _stop(signum, frame):  # SIGTERM ends the server like Ctrl-C: workers and listeners are closed
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _stop)
+    children = _start_workers(args) if args.workers > 1 else []
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("websockets").setLevel(logging.WARNING)
     vmc_address = parse_vmc_address(args.vmc) if args.vmc else None
@@ -101,7 +117,8 @@ def _serve(args: argparse.Namespace) -> int:
     if sender is not None:
         closers.append(sender.close)
     server = LiveServer(predictor, host=args.host, port=args.port, calibration=calibration, vmc=sender,
-                        allow_remote=args.allow_remote, ik=args.ik, threads=args.threads, listeners=tuple(listeners))
+                        allow_remote=args.allow_remote, ik=args.ik, threads=args.threads, listeners=tuple(listeners),
+                        reuse_port=args.reuse_port or args.workers > 1)
 
     async def main() -> None:
         await server.start()
@@ -120,7 +137,24 @@ def _serve(args: argparse.Namespace) -> int:
     finally:
         for close in closers:
             close()
+        for child in children:
+            child.terminate()
+        for child in children:
+            child.wait(30)
     return 0
+
+
+def _start_workers(args: argparse.Namespace) -> list:
+    """``--workers N``: N - 1 more ``live serve`` processes on the same port (this one is the Nth)."""
+    import subprocess
+
+    argv = [a for a in sys.argv[1:] if a != "--reuse-port"]
+    if "--workers" in argv:
+        i = argv.index("--workers")
+        del argv[i:i + 2]
+    argv = [a for a in argv if not a.startswith("--workers=")]
+    command = [sys.executable, "-m", "avatarposer.cli", *argv, "--workers", "1", "--reuse-port"]
+    return [subprocess.Popen(command) for _ in range(args.workers - 1)]
 
 
 def _replay(args: argparse.Namespace) -> int:

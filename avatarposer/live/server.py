@@ -126,11 +126,13 @@ class LiveServer:
         ik: ``'fast'`` or ``'none'`` (``StreamingPoser``).
         threads: size of the pool that runs the network.
         listeners: callables given every computed pose (e.g. the browser view).
+        reuse_port: bind with SO_REUSEPORT, so several server processes share the port and the
+            kernel spreads connections over them (``avatarposer live serve --workers N``).
     """
 
     def __init__(self, predictor: Predictor, *, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
                  calibration=None, vmc=None, allow_remote: bool = False, ik: str = "fast",
-                 threads: int = DEFAULT_THREADS, listeners: tuple[PoseListener, ...] = ()):
+                 threads: int = DEFAULT_THREADS, listeners: tuple[PoseListener, ...] = (), reuse_port: bool = False):
         check_host(host, allow_remote)
         if predictor.num_inputs != len(protocol.TRACKERS):
             raise ValueError(f"the live server drives {len(protocol.TRACKERS)}-input models (head and wrists); "
@@ -145,6 +147,7 @@ class LiveServer:
         self.listeners = tuple(listeners)
         self.template_rest = np.array(predictor.training_rest_joints, dtype=np.float64)
         self._threads = int(threads)
+        self._reuse_port = bool(reuse_port)
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
         self._server = None
         self._next_id = 0
@@ -160,7 +163,7 @@ class LiveServer:
         if self._threads > 0:
             self._executor = concurrent.futures.ThreadPoolExecutor(self._threads, thread_name_prefix="avatarposer-live")
         self._server = await serve(self._handle, self.host, self.requested_port, max_size=protocol.MAX_ACCEPTED_BYTES,
-                                   compression=None)
+                                   compression=None, reuse_port=self._reuse_port or None)
 
     @property
     def port(self) -> int:
