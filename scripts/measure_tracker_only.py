@@ -28,6 +28,7 @@ from avatarposer.model import load_checkpoint
 from avatarposer.motion import Motion
 from avatarposer.pipeline import predict_from_trackers
 from avatarposer.resample import motion_at_times
+from avatarposer.skeleton import NEUTRAL_REST_JOINTS
 from avatarposer.synthetic import reproportion_motion
 
 BODIES = {"training body": (1.0, 1.0, 1.0), "12% taller": (1.12, 1.05, 0.95), "12% shorter": (0.88, 0.95, 1.05)}
@@ -62,16 +63,20 @@ with tempfile.TemporaryDirectory() as tmp:
             true = predictor.predict_motion(TrackerSignals.from_motion(gt), gt.rest_joints,
                                             body_scale=true_body_scale(predictor, gt.rest_joints))
             reference = sequence_metrics(true, gt)
+            # Before this pipeline: the 60 Hz CSV posed on the neutral skeleton, network inputs unscaled.
+            before = sequence_metrics(predictor.predict_motion(TrackerSignals.from_motion(gt), NEUTRAL_REST_JOINTS), gt)
             toes = result.motion.forward_kinematics()[0][:, [10, 11], 2]
             toes_gt = gt_at_log.forward_kinematics()[0][:, [10, 11], 2]
             values = {"mpjpe_tracker_csv": tracker_only["mpjpe"], "mpjpe_true_skeleton": reference["mpjpe"],
+                      "mpjpe_before_neutral": before["mpjpe"],
                       "lower_pe_tracker_csv": tracker_only["lower_pe"],
                       "toe_p10_cm": 100 * np.percentile(toes, 10), "toe_p10_gt_cm": 100 * np.percentile(toes_gt, 10),
                       "head_height_error_cm": 100 * (result.calibration.head_height - (
                           gt.forward_kinematics()[0][0, 15, 2]))}
             if args.physics:
-                p, g = plausibility_metrics(result.motion), plausibility_metrics(gt_at_log)
+                p, g, r = plausibility_metrics(result.motion), plausibility_metrics(gt_at_log), plausibility_metrics(true)
                 values.update({k: p[k] for k in PHYSICS})
+                values.update({f"{k}_true_skeleton": r[k] for k in PHYSICS})
                 values.update({f"{k}_gt": g[k] for k in PHYSICS})
             for k, v in values.items():
                 rows.setdefault(k, []).append(float(v))
