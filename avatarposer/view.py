@@ -97,6 +97,45 @@ def _url(server: viser.ViserServer) -> str:
     return f"http://{host}:{server.get_port()}"
 
 
+class _ServedView:
+    """What both views share: the viser server, its address, and an idempotent :meth:`close`
+    (also as a context manager). Subclasses set ``_server``, ``_lock``, ``_closed`` and stop
+    their own threads in ``_stop_threads``."""
+
+    _server: viser.ViserServer
+
+    @property
+    def server(self) -> viser.ViserServer:
+        return self._server
+
+    @property
+    def port(self) -> int:
+        return self._server.get_port()
+
+    @property
+    def url(self) -> str:
+        """The page's address, e.g. ``http://127.0.0.1:8080``."""
+        return _url(self._server)
+
+    def close(self) -> None:
+        """Stop the view's threads and the server. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        self._stop_threads()
+        self._server.stop()
+
+    def _stop_threads(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 class _Skeleton:
     """Scene nodes of one SMPL-22 skeleton: bones, joint dots, a head dot."""
 
@@ -160,7 +199,7 @@ class _Trackers:
         self._axes.visible = True
 
 
-class MotionView:
+class MotionView(_ServedView):
     """A served view of a motion file: avatar, tracker frames, optional ground-truth ghost, time slider.
 
     Args:
@@ -219,19 +258,6 @@ class MotionView:
 
     # ---------------------------------------------------------------- API ---
     @property
-    def server(self) -> viser.ViserServer:
-        return self._server
-
-    @property
-    def port(self) -> int:
-        return self._server.get_port()
-
-    @property
-    def url(self) -> str:
-        """The page's address, e.g. ``http://127.0.0.1:8080``."""
-        return _url(self._server)
-
-    @property
     def num_frames(self) -> int:
         return self._motion.num_frames
 
@@ -271,22 +297,10 @@ class MotionView:
         while not self._stop.wait(0.5):
             pass
 
-    def close(self) -> None:
-        """Stop the player and the server. Idempotent."""
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
+    def _stop_threads(self) -> None:
         self._playing.clear()
         self._stop.set()
         self._player.join(timeout=5.0)
-        self._server.stop()
-
-    def __enter__(self) -> "MotionView":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     # ----------------------------------------------------------- internals ---
     def _check_open(self) -> None:
@@ -360,7 +374,7 @@ def view_motion(motion: Motion, reference: Motion | None = None, *, host: str = 
             pass
 
 
-class LiveView:
+class LiveView(_ServedView):
     """A served live view: call :meth:`update` with each new pose (see the module docstring)."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8080):
@@ -381,18 +395,6 @@ class LiveView:
         self._status = self._server.gui.add_markdown("waiting for poses")
         self._thread = threading.Thread(target=self._draw_loop, name="avatarposer-liveview", daemon=True)
         self._thread.start()
-
-    @property
-    def server(self) -> viser.ViserServer:
-        return self._server
-
-    @property
-    def port(self) -> int:
-        return self._server.get_port()
-
-    @property
-    def url(self) -> str:
-        return _url(self._server)
 
     @property
     def received_frames(self) -> int:
@@ -436,26 +438,14 @@ class LiveView:
             self._received += 1
         self._wake.set()
 
-    def close(self) -> None:
-        """Stop drawing and the server. Idempotent."""
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
+    def _stop_threads(self) -> None:
         self._stop.set()
         self._wake.set()
         self._thread.join(timeout=5.0)
-        self._server.stop()
-
-    def __enter__(self) -> "LiveView":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def _draw_loop(self) -> None:
         period = 1.0 / LIVE_DRAW_HZ
-        status_at, received_at, rate, idle_shown = time.perf_counter(), 0, 0.0, True
+        status_at, received_at, rate, idle_shown, status = time.perf_counter(), 0, 0.0, True, "waiting"
         while True:
             self._wake.wait(STATUS_REFRESH_S)
             if self._stop.is_set():

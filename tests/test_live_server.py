@@ -546,13 +546,34 @@ def test_a_client_that_sends_without_reading_still_gets_every_reply(predictor, m
     assert sum(r["type"] == "error" for r in replies) == 6
 
 
-def test_serve_command_runs_with_a_calibration_file_and_vmc(tmp_path, predictor):
-    """``avatarposer live serve`` as a real process: ready carries the file's body, VMC bundles go out."""
+def _serve_process(port: int, *args: str):
+    """``avatarposer live serve --port PORT ARGS`` as a real process (its own session), once it accepts connections."""
     import os
     import socket
     import subprocess
     import sys
     import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "avatarposer.cli", "live", "serve", "--port", str(port), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=dict(os.environ),
+                            start_new_session=True)
+    deadline = time.monotonic() + 180
+    while True:
+        if proc.poll() is not None:
+            raise AssertionError(f"the server exited: {proc.stdout.read()}")
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return proc
+        except OSError:
+            if time.monotonic() > deadline:
+                proc.kill()
+                raise AssertionError("the server did not start within 180 s") from None
+            time.sleep(0.2)
+
+
+def test_serve_command_runs_with_a_calibration_file_and_vmc(tmp_path, predictor):
+    """``avatarposer live serve`` as a real process: ready carries the file's body, VMC bundles go out."""
+    import socket
 
     from pythonosc.osc_bundle import OscBundle
 
@@ -569,20 +590,9 @@ def test_serve_command_runs_with_a_calibration_file_and_vmc(tmp_path, predictor)
     receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     receiver.bind(("127.0.0.1", 0))
     receiver.settimeout(30)
-    proc = subprocess.Popen([sys.executable, "-m", "avatarposer.cli", "live", "serve", "--port", str(port),
-                             "--calibration", str(tmp_path / "me.json"),
-                             "--vmc", f"127.0.0.1:{receiver.getsockname()[1]}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=dict(os.environ))
+    proc = _serve_process(port, "--calibration", str(tmp_path / "me.json"),
+                          "--vmc", f"127.0.0.1:{receiver.getsockname()[1]}")
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            assert proc.poll() is None, proc.stdout.read()
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-                break
-            except OSError:
-                assert time.monotonic() < deadline, "the server did not start"
-                time.sleep(0.2)
         times, pos, quat = _walk_frames(0.1)
 
         async def scenario(c):
@@ -610,25 +620,13 @@ def test_serve_workers_share_the_port_and_stop_together():
     import os
     import socket
     import subprocess
-    import sys
     import time
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, "-m", "avatarposer.cli", "live", "serve", "--port", str(port),
-                             "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=dict(os.environ), start_new_session=True)
+    proc = _serve_process(port, "--workers", "2")
     try:
-        deadline = time.monotonic() + 180
-        while True:  # both workers print their banner once they listen
-            assert proc.poll() is None
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-                break
-            except OSError:
-                assert time.monotonic() < deadline, "the server did not start"
-                time.sleep(0.2)
         time.sleep(3.0)  # the second worker may bind a moment later
         times, pos, quat = _walk_frames(0.1)
 
