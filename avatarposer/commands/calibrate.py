@@ -46,20 +46,17 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "(about 1-2 %% less accurate)")
 
 
-def template_rest_joints(template: str) -> tuple[np.ndarray, str]:
-    """(22,3) rest joints [m] and a name for ``--template``: 'default' or a motion .npz."""
+def template_rest_joints(template: str) -> tuple[np.ndarray, float | None, str]:
+    """(22,3) rest joints [m], the template's standing head height [m] (None when unknown) and a name
+    for ``--template``: 'default' (the shipped model's training body) or a motion .npz."""
     if template == "default":
         from ..model import load_checkpoint
-        from ..skeleton import NEUTRAL_REST_JOINTS
 
         predictor = load_checkpoint("default")
-        rest = getattr(predictor, "training_rest_joints", None)
-        if rest is None:
-            return NEUTRAL_REST_JOINTS.copy(), "the neutral skeleton (the default model names no training body)"
-        return np.asarray(rest, dtype=np.float64), "the default model's training body"
+        return predictor.training_rest_joints, predictor.training_head_height, "the default model's training body"
     from ..motion import Motion
 
-    return Motion.load(template).rest_joints, str(template)
+    return Motion.load(template).rest_joints, None, str(template)
 
 
 def _report(calib: Calibration, template_name: str, template_rest: np.ndarray) -> str:
@@ -90,9 +87,10 @@ def run_command(args: argparse.Namespace) -> int:
     from ..features import load_tracker_log
 
     signals = load_tracker_log(args.log)
-    rest, name = template_rest_joints(args.template)
+    rest, head_height, name = template_rest_joints(args.template)
     calib = calibrate(signals, rest, floor_z=args.floor, height=args.height, window_seconds=args.window,
-                      search_seconds=args.seconds, require_still=not args.allow_moving, source=str(args.log))
+                      search_seconds=args.seconds, require_still=not args.allow_moving, source=str(args.log),
+                      template_head_height=head_height)
     print(_report(calib, name, rest))
     calib.save(args.out)
     print(f"wrote {args.out}")

@@ -349,7 +349,8 @@ class _Connection:
         try:
             cal = await self.server.run(lambda: calibrate(
                 signals, self.server.template_rest, window_seconds=CALIBRATION_WINDOW_SECONDS,
-                offsets=offsets if device else None, source=f"live stream (client {self.id})"))
+                offsets=offsets if device else None, source=f"live stream (client {self.id})",
+                template_head_height=self.server.predictor.training_head_height))
         except CalibrationError as exc:
             return str(exc)
         self.avatar = _Avatar.of(cal, self.server.template_rest)

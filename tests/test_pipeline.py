@@ -1,0 +1,103 @@
+"""Tests of avatarposer.pipeline: tracker input alone, any rate, a user of unknown size."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from avatarposer.demo import headset_log
+from avatarposer.features import TrackerSignals, load_tracker_log, save_tracker_log
+from avatarposer.metrics import sequence_metrics
+from avatarposer.model import load_checkpoint
+from avatarposer.motion import Motion
+from avatarposer.pipeline import predict_from_trackers
+from avatarposer.resample import motion_at_times
+from avatarposer.skeleton import NEUTRAL_REST_JOINTS
+from avatarposer.synthetic import reproportion_motion, synthetic_motion
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def predictor():
+    return load_checkpoint("default")
+
+
+def _toe_p10(motion: Motion) -> float:
+    return float(np.percentile(motion.forward_kinematics()[0][:, [10, 11], 2], 10))
+
+
+def _through_csv(signals: TrackerSignals, tmp_path) -> TrackerSignals:
+    save_tracker_log(signals, tmp_path / "log.csv")
+    return load_tracker_log(tmp_path / "log.csv")
+
+
+@pytest.mark.parametrize("height_scale", [0.9, 1.17])  # performers of about 1.50 and 1.95 m
+def test_synthetic_performers_are_sized_and_stand_on_the_floor(predictor, height_scale, tmp_path):
+    base = synthetic_motion("reach", seconds=4, seed=1)
+    gt = reproportion_motion(base, height_scale)
+    log = _through_csv(headset_log(gt, 90.0), tmp_path)
+    result = predict_from_trackers(predictor, log)
+    true_head = gt.forward_kinematics()[0][0, 15, 2]
+    assert result.calibration.head_height == pytest.approx(true_head, abs=0.03)
+    # The avatar is the training body scaled to the user: its head-to-toe span matches the performer's.
+    span = lambda rest: rest[15, 1] - rest[[10, 11], 1].min()  # noqa: E731
+    assert span(result.calibration.rest_joints) == pytest.approx(span(gt.rest_joints), rel=0.04)
+    gt_at_log = motion_at_times(gt, result.times)
+    assert abs(_toe_p10(result.motion) - _toe_p10(gt_at_log)) < 0.02  # neither floating nor sinking
+
+
+def test_prediction_comes_back_at_the_log_timestamps_with_the_trackers_met(predictor, tmp_path):
+    gt = synthetic_motion("walk", seconds=3, seed=2)
+    signals = headset_log(gt, 72.0)
+    jitter = np.random.default_rng(0).uniform(-0.002, 0.002, len(signals.times))
+    signals = dataclasses.replace(signals, times=signals.times + jitter)
+    result = predict_from_trackers(predictor, _through_csv(signals, tmp_path))
+    assert result.motion.num_frames == len(signals.times)
+    np.testing.assert_allclose(result.times, signals.times, atol=1e-9)
+    pos = result.motion.forward_kinematics()[0]
+    np.testing.assert_allclose(pos[:, 15], signals.positions[:, 0], atol=1e-4)  # the root follows the headset
+    assert np.abs(pos[:, [20, 21]] - signals.positions[:, 1:]).max() < 1e-3  # hands on the controllers
+    assert result.motion_60hz.fps == 60.0
+
+
+def test_a_real_clip_on_a_taller_body_from_its_csv_alone(predictor, bandai_bvh_dir, tmp_path):
+    """Real mocap re-posed on a body 12 % taller with longer legs: the calibrated tracker-only
+    prediction is far better than posing the log on the neutral skeleton, and stands on the floor."""
+    from avatarposer.retarget import retarget_bvh
+
+    clip = retarget_bvh(next(bandai_bvh_dir.glob("*_walk_normal_001.bvh")), fps=60)
+    gt = reproportion_motion(clip, 1.12, legs=1.05, arms=0.95)
+    result = predict_from_trackers(predictor, _through_csv(headset_log(gt, 90.0), tmp_path))
+    gt_at_log = motion_at_times(gt, result.times)
+    calibrated = sequence_metrics(result.motion, gt_at_log)["mpjpe"]
+    neutral = sequence_metrics(predictor.predict_motion(TrackerSignals.from_motion(gt), NEUTRAL_REST_JOINTS), gt)["mpjpe"]
+    assert calibrated < 0.5 * neutral, (calibrated, neutral)
+    assert abs(_toe_p10(result.motion) - _toe_p10(gt_at_log)) < 0.02
+    assert result.calibration.body_scale == pytest.approx(1.12 * (1.0 + 0.05 * 0.55), rel=0.05)
+
+
+def test_a_given_calibration_is_used_as_is(predictor, tmp_path):
+    from avatarposer.calibration import calibrate
+
+    gt = synthetic_motion("crouch", seconds=3, seed=3)
+    standing = synthetic_motion("reach", seconds=2, seed=3)
+    cal = calibrate(TrackerSignals.from_motion(standing), predictor.training_rest_joints, require_still=False,
+                    template_head_height=predictor.training_head_height)
+    result = predict_from_trackers(predictor, headset_log(gt, 60.0), cal)
+    arms = [16, 17, 18, 19, 20, 21]
+    others = [j for j in range(22) if j not in arms]
+    np.testing.assert_array_equal(result.calibration.rest_joints[others], cal.rest_joints[others])
+    # No T-pose measured the arm span: the arms may only grow, until they reach the controllers.
+    length = lambda rest: np.linalg.norm(rest[20] - rest[18]) + np.linalg.norm(rest[18] - rest[16])  # noqa: E731
+    assert length(result.calibration.rest_joints) >= length(cal.rest_joints) - 1e-12
+    assert result.calibration.body_scale == cal.body_scale
+
+
+def test_predict_motion_refuses_uneven_or_lost_frames(predictor):
+    signals = headset_log(synthetic_motion("walk", seconds=1), 60.0)
+    uneven = dataclasses.replace(signals, times=signals.times + np.linspace(0, 0.01, len(signals.times)) ** 2)
+    with pytest.raises(ValueError, match="uneven timestamps; resample first"):
+        predictor.predict_motion(uneven, NEUTRAL_REST_JOINTS)
