@@ -329,8 +329,9 @@ class _Connection:
                                                convention=self.hello.convention,
                                                calibration=None if cal is None else calibration_summary(cal)))
 
-    async def _calibrate(self) -> str | None:
-        """Calibrate from the buffered frames; None on success, else why not."""
+    async def _calibrate(self, require_still: bool = True) -> str | None:
+        """Calibrate from the buffered frames; None on success, else why not. ``require_still=False``:
+        estimate the standing head from the upright frames when the user never stood still."""
         from ..calibration import CalibrationError, calibrate
 
         frames = list(self.buffer)
@@ -350,7 +351,7 @@ class _Connection:
             cal = await self.server.run(lambda: calibrate(
                 signals, self.server.template_rest, window_seconds=CALIBRATION_WINDOW_SECONDS,
                 offsets=offsets if device else None, source=f"live stream (client {self.id})",
-                template_head_height=self.server.predictor.training_head_height))
+                template_head_height=self.server.predictor.training_head_height, require_still=require_still))
         except CalibrationError as exc:
             return str(exc)
         self.avatar = _Avatar.of(cal, self.server.template_rest)
@@ -420,10 +421,14 @@ class _Connection:
             await self.send(protocol.error_message(
                 f"calibration failed: {error} (tried the recent frames and the next {CALIBRATE_WAIT_SECONDS:g} s)"))
         if self.auto and time - self.first_time > AUTO_CALIBRATION_SECONDS:
-            self.auto = False
+            self.auto = False  # no still standing pose: measure the upright head of the moving user instead
+            moving = await self._calibrate(require_still=False)
+            if moving is None:
+                await self._ready()
+                return
             await self.send(protocol.error_message(
-                f"auto-calibration found no still standing pose in the first {AUTO_CALIBRATION_SECONDS:g} s "
-                f"({error}); the avatar keeps the template body. Stand still and send {{\"type\":\"calibrate\"}}"))
+                f"auto-calibration found no standing pose in the first {AUTO_CALIBRATION_SECONDS:g} s "
+                f"({moving}); the avatar keeps the template body. Stand still and send {{\"type\":\"calibrate\"}}"))
 
 
 def _kind(item) -> str:
