@@ -376,6 +376,27 @@ def test_auto_calibration_sends_a_new_ready_with_the_users_body(predictor):
     assert len(poses) == len(sig.positions) and all(_finite(p) for p in poses)
 
 
+def test_auto_calibration_of_a_user_who_never_stands_still_uses_the_moving_estimate(predictor):
+    """A walk from the first frame: no still window in 10 s, so the upright head of the moving user sizes
+    the avatar (as the offline pipeline does) and a ready follows."""
+    times, pos, quat = _walk_frames(11.0, fps=30.0)
+
+    async def scenario(c):
+        await c.hello(rate=30.0)
+        return await _stream(c, 0, 0.0, pos, quat, fps=30.0)
+
+    with BackgroundServer(LiveServer(predictor, port=0)) as running:
+        got = _run(running.url, scenario)
+    readies = [m for m in got if m["type"] == "ready"]
+    assert [m for m in got if m["type"] == "error"] == []
+    assert len(readies) == 1 and readies[0]["calibration"]["head_source"] == "moving"
+    first = next(k for k, m in enumerate(got) if m["type"] == "ready")
+    assert [m for m in got[:first] if m["type"] == "pose"][-1]["time"] >= 10.0  # after the still-pose search
+    walker = synthetic_motion("walk", seconds=1.0).rest_joints  # the neutral skeleton walks
+    ratio = rest_head_height(np.array(readies[0]["rest_joints"])) / rest_head_height(walker)
+    assert ratio == pytest.approx(1.0, abs=0.04)
+
+
 async def _stream(c, seq0, t0, positions, quats, fps=60.0) -> list[dict]:
     """Send frames one at a time; every message received meanwhile (poses, readies, errors), in order."""
     got = []

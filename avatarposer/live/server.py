@@ -87,7 +87,7 @@ def check_host(host: str, allow_remote: bool) -> None:
 def calibration_summary(cal) -> dict:
     """JSON-safe summary of a ``calibration.Calibration`` for the ``ready`` message."""
     out = {}
-    for key in ("source", "floor_z", "floor_source", "head_height", "height", "arm_span", "body_scale"):
+    for key in ("source", "floor_z", "floor_source", "head_height", "head_source", "height", "arm_span", "body_scale"):
         value = getattr(cal, key, None)
         if isinstance(value, (float, int, np.floating, np.integer)) and not isinstance(value, bool):
             value = round(float(value), 6) if np.isfinite(value) else None
