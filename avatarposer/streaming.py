@@ -9,8 +9,9 @@
   timestamps, jitter and gaps, quaternions that may be NaN, zero or non-unit,
   trackers marked lost, jumps and recentres. The network runs on a 60 Hz grid
   (inputs interpolated onto it), the pose comes back at the input's timestamp
-  (rotations of the newest grid frame, root and arm IK from this frame's trackers),
-  always finite, with a status from :data:`STATUSES`.
+  (the newest grid frame's rotations carried on at their rate to that time, root
+  and arm IK from this frame's trackers), always finite, with a status from
+  :data:`STATUSES`.
 
 With the default :class:`~avatarposer.model.CausalAvatarPoser` each step runs
 the network on the new frame alone: the model's one-frame step
@@ -155,6 +156,7 @@ class StreamingPoser:
         self._tick: tuple[np.ndarray, np.ndarray] | None = None  # tracker pose at the last 60 Hz grid frame
         self._next_tick = 0.0
         self._local: np.ndarray | None = None  # newest network output (smoothed)
+        self._rate: np.ndarray | None = None  # (22,3) its rotation per 60 Hz frame (local rotvec), for extrapolation
 
     # ------------------------------------------------------------- clean 60 Hz frames ---
     def step(self, rotations: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -269,7 +271,7 @@ class StreamingPoser:
                 status, messages = "degraded", [f"gap of {1000 * dt:.0f} ms", *messages]
 
         self._advance(time, rotations, positions)
-        local, trans = self._place(self._local, rotations, positions)
+        local, trans = self._place(self._extrapolated(time), rotations, positions)
         if not (np.isfinite(local).all() and np.isfinite(trans).all()):
             self._restart_pending = True
             return self._lost(time, "the prediction was not finite; restarting")
@@ -320,7 +322,8 @@ class StreamingPoser:
 
     def _advance(self, time: float, rotations: np.ndarray, positions: np.ndarray) -> None:
         """Run the network on every 60 Hz grid frame up to ``time``, interpolating from the last valid input."""
-        if self._tick is None:  # (re)start: zero velocity at this frame
+        fresh = self._tick is None
+        if fresh:  # (re)start: zero velocity at this frame
             self._tick, self._next_tick = (rotations, positions), time
         while self._next_tick <= time + 1e-9:
             if self._good is not None and self._next_tick < time - 1e-9 and self._good[0] < self._next_tick:
@@ -329,9 +332,23 @@ class StreamingPoser:
                 frame = (_slerp(r0, rotations, w), p0 + w * (positions - p0))
             else:
                 frame = (rotations, positions)
-            self._local = self._network(self._tick, frame)
-            self._tick = frame
+            local = self._network(self._tick, frame)
+            self._rate = (None if self._local is None or fresh else
+                          Rotation.from_matrix(np.swapaxes(self._local, -1, -2) @ local).as_rotvec())
+            fresh = False
+            self._local, self._tick = local, frame
             self._next_tick += 1.0 / DEFAULT_FPS
+
+    def _extrapolated(self, time: float) -> np.ndarray:
+        """(22,3,3) pose at ``time``: the newest 60 Hz output, carried on at its rate to ``time``.
+
+        Between grid frames (a 90 Hz frame is up to 1/60 s after the newest one) each joint keeps
+        turning at its rate over the last grid frame, so the pose does not lag the trackers.
+        """
+        ahead = (time - (self._next_tick - 1.0 / DEFAULT_FPS)) * DEFAULT_FPS  # in [0, 1) grid frames
+        if self._rate is None or ahead < 1e-6:
+            return self._local
+        return self._local @ Rotation.from_rotvec(self._rate * ahead).as_matrix()
 
     def _lost(self, time: float, why: str) -> StreamPose:
         """Hold the last good pose (status lost); after HOLD_SECONDS the next good frame restarts the stream."""

@@ -296,3 +296,24 @@ def test_shipped_model_streams_int8_close_to_fp32():
     a = _push_all(StreamingPoser(predictor, predictor.training_rest_joints, quantize="none"), times, pos, quat)
     b = _push_all(StreamingPoser(predictor, predictor.training_rest_joints), times, pos, quat)
     assert max(np.abs(x.local_rotmats - y.local_rotmats).max() for x, y in zip(a, b)) < 0.05
+
+
+def test_push_between_grid_frames_does_not_lag():
+    """A 90 Hz frame halfway between two 60 Hz grid frames gets the pose carried on at its rate:
+    much closer to the halfway pose than the newest grid frame's pose is."""
+    from avatarposer.model import load_checkpoint
+    from scipy.spatial.transform import Rotation, Slerp
+
+    predictor = load_checkpoint("default")
+    t60, p60, q60 = _device_frames(120)
+    ref = _push_all(StreamingPoser(predictor, predictor.training_rest_joints), t60, p60, q60)
+    times, pos, quat = _device_frames(180, 90.0)
+    out = _push_all(StreamingPoser(predictor, predictor.training_rest_joints), times, pos, quat)
+    lag, carried = [], []
+    for i in range(61, 179, 2):  # odd 90 Hz frames sit halfway between 60 Hz frames k and k + 1
+        k = int(np.floor(times[i] * 60 + 1e-9))
+        halfway = np.stack([Slerp([0, 1], Rotation.from_matrix(np.stack([ref[k].local_rotmats[j], ref[k + 1].local_rotmats[j]])))(0.5).as_matrix()
+                            for j in range(22)])
+        lag.append(np.abs(ref[k].local_rotmats - halfway).max())
+        carried.append(np.abs(out[i].local_rotmats - halfway).max())
+    assert np.median(carried) < 0.7 * np.median(lag), (np.median(carried), np.median(lag))
