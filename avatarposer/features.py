@@ -87,6 +87,12 @@ class TrackerSignals:
         bad = bad.any(-1)
         if bad.any():
             raise ValueError(f"TrackerSignals: NaN or inf tracker values at frames {np.flatnonzero(bad)[:10].tolist()}")
+        present = self.rotations if self.missing is None else np.where(self.missing[..., None, None], np.eye(3),
+                                                                         self.rotations)
+        skewed = np.flatnonzero(~is_rotation(present).all(-1))
+        if skewed.size:
+            raise ValueError(f"TrackerSignals: tracker rotations are not rotation matrices (orthonormal, det +1; "
+                             f"scaled or mirrored?) at frames {skewed[:10].tolist()}")
 
     @classmethod
     def from_motion(cls, motion: Motion, num_inputs: int = 3) -> "TrackerSignals":
@@ -100,6 +106,17 @@ class TrackerSignals:
         if self.times is not None:
             return self.times.copy()
         return np.arange(len(self.positions)) / self.fps
+
+
+ROTATION_TOLERANCE = 1e-4  # |R^T R - I| and |det R - 1| beyond this: not a rotation
+
+
+def is_rotation(matrices: np.ndarray) -> np.ndarray:
+    """(...,3,3) -> (...) bool: orthonormal with determinant +1, to ``ROTATION_TOLERANCE``."""
+    m = np.asarray(matrices, dtype=np.float64)
+    gram = np.swapaxes(m, -1, -2) @ m
+    return (np.abs(gram - np.eye(3)).max((-1, -2)) <= ROTATION_TOLERANCE) & \
+        (np.abs(np.linalg.det(m) - 1.0) <= ROTATION_TOLERANCE)
 
 
 def nominal_fps(times: np.ndarray) -> float:

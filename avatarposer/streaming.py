@@ -32,7 +32,7 @@ import dataclasses
 
 from scipy.spatial.transform import Rotation
 
-from .features import tracked_joints, tracker_features
+from .features import is_rotation, tracked_joints, tracker_features
 from .ik import IK_METHODS, two_bone_ik
 from .model import HEAD_CHAIN, CausalAvatarPoser, Predictor, RotationSmoother, pose_from_6d
 from .motion import DEFAULT_FPS
@@ -176,6 +176,9 @@ class StreamingPoser:
         if rotations.shape != (k, 3, 3) or positions.shape != (k, 3):
             raise ValueError(f"a {k}-input model needs rotations ({k}, 3, 3) and positions ({k}, 3), "
                              f"got {rotations.shape} and {positions.shape}")
+        if not (np.isfinite(rotations).all() and np.isfinite(positions).all() and is_rotation(rotations).all()):
+            raise ValueError("step() takes clean frames: finite positions and rotation matrices (orthonormal, det +1); "
+                             "the stream is unchanged. Use push() for raw device frames (NaN, lost trackers, ...)")
         previous, self._previous = self._previous, (rotations, positions)
         if previous is None:
             return None

@@ -356,3 +356,18 @@ def test_inf_is_an_error_even_with_allow_missing(tmp_path):
                                                                 np.tile([1.0, 0, 0, 0], (12, 3, 1)))))
     with pytest.raises(TrackerLogError, match=r"inf.npz: inf tracker values at frames \[3\] \(NaN marks a lost"):
         load_tracker_log(tmp_path / "inf.npz", allow_missing=True)
+
+
+def test_tracker_signals_refuse_scaled_or_mirrored_rotations():
+    from avatarposer.features import TrackerSignals, is_rotation
+
+    rot = np.broadcast_to(np.eye(3), (4, 3, 3, 3)).copy()
+    pos = np.zeros((4, 3, 3))
+    TrackerSignals(rot, pos, (15, 20, 21), 60.0)
+    scaled, mirrored = rot.copy(), rot.copy()
+    scaled[2, 1] *= 1.01
+    mirrored[3, 0, 0, 0] = -1.0
+    assert is_rotation(rot).all() and not is_rotation(scaled[2, 1]) and not is_rotation(mirrored[3, 0])
+    for bad, frame in ((scaled, 2), (mirrored, 3)):
+        with pytest.raises(ValueError, match=rf"not rotation matrices .* at frames \[{frame}\]"):
+            TrackerSignals(bad, pos, (15, 20, 21), 60.0)

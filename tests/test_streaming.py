@@ -317,3 +317,19 @@ def test_push_between_grid_frames_does_not_lag():
         lag.append(np.abs(ref[k].local_rotmats - halfway).max())
         carried.append(np.abs(out[i].local_rotmats - halfway).max())
     assert np.median(carried) < 0.7 * np.median(lag), (np.median(carried), np.median(lag))
+
+
+def test_step_refuses_unclean_frames_without_touching_the_stream():
+    predictor, signals = _predictor("default"), _signals(20)
+    clean = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none")
+    probed = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none")
+    for t in range(10):
+        a, b = clean.step(signals.rotations[t], signals.positions[t]), probed.step(signals.rotations[t], signals.positions[t])
+    nan = signals.positions[10].copy()
+    nan[1, 0] = np.nan
+    for rot, pos in ((signals.rotations[10], nan), (1.5 * signals.rotations[10], signals.positions[10])):
+        with pytest.raises(ValueError, match="clean frames"):
+            probed.step(rot, pos)
+    for t in range(10, 20):
+        a, b = clean.step(signals.rotations[t], signals.positions[t]), probed.step(signals.rotations[t], signals.positions[t])
+    np.testing.assert_array_equal(a[0], b[0])
