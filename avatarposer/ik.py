@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from .fk import forward_kinematics
-from .rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from .rotations import axis_angle_to_matrix, cross_np, matrix_to_axis_angle
 from .skeleton import NUM_JOINTS, PARENTS
 
 IK_METHODS = ("none", "fast", "adam")  # no refinement, analytic two-bone (default), the paper's 5 Adam steps
@@ -31,7 +31,6 @@ SPINE = (3, 6, 9)  # pelvis -> spine3, the collars' common ancestors
 ARM_JOINTS: tuple[int, ...] = SHOULDERS + ELBOWS  # the joints IK may change
 ADAM_STEPS, ADAM_LR = 5, 0.1  # the official ik_module's n_iter and learning_rate
 _EPS = 1e-6
-_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])  # cyclic index shifts for the cross product
 _FALLBACK_POLES = (np.array([0.0, 0.0, -1.0]), np.array([1.0, 0.0, 0.0]))  # world down, then +x
 
 
@@ -65,11 +64,6 @@ def _norm(v: np.ndarray) -> np.ndarray:
     return np.sqrt((v * v).sum(-1, keepdims=True))
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(...,3) x2 -> (...,3) cross product ``a x b``."""
-    return a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT]
-
-
 # 3x3 matrices flattened row-major: the identity, and the skew matrix [v]x = v[_SKEW_INDEX] * _SKEW_SIGN.
 _EYE_FLAT = np.eye(3).ravel()
 _SKEW_INDEX = np.array([0, 2, 1, 2, 0, 0, 1, 0, 0])
@@ -84,7 +78,7 @@ def rotation_between(v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
     """
     a = v1 / np.maximum(_norm(v1), _EPS)
     b = v2 / np.maximum(_norm(v2), _EPS)
-    v = _cross(a, b)
+    v = cross_np(a, b)
     c = (a * b).sum(-1, keepdims=True)
     outer = (v[..., :, None] * v[..., None, :]).reshape(*c.shape[:-1], 9)
     flat = c * _EYE_FLAT + v[..., _SKEW_INDEX] * _SKEW_SIGN + outer / np.maximum(1 + c, _EPS)

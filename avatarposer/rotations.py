@@ -186,13 +186,21 @@ def matrix_to_rot6d_np(matrix: np.ndarray) -> np.ndarray:
     return np.concatenate([m[..., :, 0], m[..., :, 1]], -1)
 
 
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])  # cyclic index shifts for the cross product
+
+
+def cross_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(...,3) x2 -> (...,3) cross product ``a x b`` (``np.cross`` without its per-call overhead)."""
+    return a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT]
+
+
 def rot6d_to_matrix_np(rot6d: np.ndarray) -> np.ndarray:
     """(...,6) 6D rotation -> (...,3,3) matrix by Gram-Schmidt (keeps float32 input float32)."""
     a1, a2 = rot6d[..., :3], rot6d[..., 3:]
     b1 = a1 / np.maximum(np.sqrt((a1 * a1).sum(-1, keepdims=True)), _EPS)
     b2 = a2 - (b1 * a2).sum(-1, keepdims=True) * b1
     b2 = b2 / np.maximum(np.sqrt((b2 * b2).sum(-1, keepdims=True)), _EPS)
-    return np.stack([b1, b2, np.cross(b1, b2)], -1)
+    return np.stack([b1, b2, cross_np(b1, b2)], -1)
 
 
 def euler_to_matrix_np(angles_deg: np.ndarray, order: str) -> np.ndarray:
