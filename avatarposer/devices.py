@@ -31,6 +31,7 @@ values; bad shapes and unknown conventions raise :class:`DeviceConventionError`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, Mapping
 
@@ -105,6 +106,9 @@ XR_TO_WORLD = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 # Unity = OpenXR with z negated: Unity's OpenXR plugin converts XrVector3f (x, y, z) -> Vector3(x, y, -z)
 # and XrQuaternionf (x, y, z, w) -> Quaternion(-x, -y, z, w).
 UNITY_TO_XR = np.diag([1.0, 1.0, -1.0])
+# OpenXR, WebXR and OpenVR share these axes: right-handed, +y up, -z forward, +x right.
+_XR_AXES = dict(handedness="right", to_world=XR_TO_WORLD, canonical_to_local=_I3, up=(0.0, 1.0, 0.0),
+                forward=(0.0, 0.0, -1.0), right=(1.0, 0.0, 0.0))
 
 CONVENTION_TABLE: dict[str, AxisConvention] = {
     "world": AxisConvention(
@@ -114,21 +118,21 @@ CONVENTION_TABLE: dict[str, AxisConvention] = {
         # forward -y: the upright T-pose of skeleton.BODY_TO_WORLD (body +z -> world -y), Blender's front.
         source="avatarposer/skeleton.py (AMASS / MuJoCo z-up world, SMPL body frame)"),
     "openxr": AxisConvention(
-        "openxr", "right", XR_TO_WORLD, _I3, up=(0.0, 1.0, 0.0), forward=(0.0, 0.0, -1.0), right=(1.0, 0.0, 0.0),
+        "openxr", **_XR_AXES,
         quaternion="xyzw (XrQuaternionf)",
         pose="XrPosef in a LOCAL/STAGE reference space: VIEW space for the head, /input/grip/pose for the hands",
         # OpenXR spec, "Coordinate System": right-handed, +x right, +y up, +z back (toward the user),
         # metres; XR_REFERENCE_SPACE_TYPE_VIEW: centroid of the view origins, +y up, +x right, -z forward.
         source="OpenXR specification: Coordinate System; Reference Spaces; Standard pose identifiers"),
     "webxr": AxisConvention(
-        "webxr", "right", XR_TO_WORLD, _I3, up=(0.0, 1.0, 0.0), forward=(0.0, 0.0, -1.0), right=(1.0, 0.0, 0.0),
+        "webxr", **_XR_AXES,
         quaternion="xyzw (XRRigidTransform.orientation, a DOMPointReadOnly)",
         pose="XRPose.transform: XRViewerPose for the head, XRInputSource.gripSpace for the hands",
         # WebXR Device API: spaces are right-handed, +x right, +y up, -z forward, metres; gripSpace
         # origin at the fist centroid with the same axes as the OpenXR grip pose.
         source="WebXR Device API (W3C): XRSpace, XRRigidTransform, XRInputSource.gripSpace"),
     "openvr": AxisConvention(
-        "openvr", "right", XR_TO_WORLD, _I3, up=(0.0, 1.0, 0.0), forward=(0.0, 0.0, -1.0), right=(1.0, 0.0, 0.0),
+        "openvr", **_XR_AXES,
         quaternion="xyzw after openvr_matrix_to_pose",
         pose="HmdMatrix34_t (float m[3][4], row-major [R | t]) in TrackingUniverseStanding",
         # openvr.h: "right-handed system; +y is up; +x is to the right; -z is forward; Distance unit is meters"
@@ -287,6 +291,13 @@ class DeviceOffsets:
         """(3,3) [m] offset translations in :data:`TRACKERS` order."""
         return np.stack([getattr(self, n).translation for n in TRACKERS])
 
+    @functools.cached_property
+    def _quaternions(self) -> np.ndarray:
+        """(3,4) wxyz of :attr:`rotations`, converted once: the live server applies them every frame."""
+        q = matrix_to_quaternion_np(self.rotations)
+        q.flags.writeable = False
+        return q
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dict: ``family`` and, per tracker, ``rotation`` (3x3 rows) and ``translation`` [m]."""
         return {"family": self.family, **{n: getattr(self, n).to_dict() for n in TRACKERS}}
@@ -432,6 +443,11 @@ def _proper(info: AxisConvention) -> np.ndarray:
     return info.to_world @ info.canonical_to_local
 
 
+# (4,) wxyz of each convention's :func:`_proper` rotation, converted once (it is used every frame).
+_PROPER_WXYZ: dict[str, np.ndarray] = {name: matrix_to_quaternion_np(_proper(info))
+                                       for name, info in CONVENTION_TABLE.items()}
+
+
 def device_to_joint_poses(convention: str, positions, quaternions_xyzw, offsets: DeviceOffsets | None = None
                           ) -> tuple[np.ndarray, np.ndarray]:
     """Device poses in a client's convention -> SMPL joint world poses.
@@ -458,11 +474,11 @@ def device_to_joint_poses(convention: str, positions, quaternions_xyzw, offsets:
     if convention == "world":
         return pos.copy(), q
     off = _offsets(offsets)
-    device_q = _quat_mul(matrix_to_quaternion_np(_proper(info)), _conjugate_by(q, info.canonical_to_local.T))
+    device_q = _quat_mul(_PROPER_WXYZ[convention], _conjugate_by(q, info.canonical_to_local.T))
     device_p = pos @ info.to_world.T
     with np.errstate(invalid="ignore", divide="ignore"):
         joint_p = device_p + (_rotmat(device_q) @ off.translations[..., None])[..., 0]
-    joint_q = _quat_mul(device_q, matrix_to_quaternion_np(off.rotations))
+    joint_q = _quat_mul(device_q, off._quaternions)
     return joint_p, joint_q
 
 
@@ -485,30 +501,31 @@ def joint_to_device_poses(convention: str, positions, quaternions_wxyz, offsets:
     if convention == "world":
         return pos.copy(), quat_wxyz_to_xyzw(q)
     off = _offsets(offsets)
-    device_q = _quat_mul(q, _quat_conj(matrix_to_quaternion_np(off.rotations)))
+    device_q = _quat_mul(q, _quat_conj(off._quaternions))
     with np.errstate(invalid="ignore", divide="ignore"):
         device_p = pos - (_rotmat(device_q) @ off.translations[..., None])[..., 0]
-    world_to_proper = _quat_conj(matrix_to_quaternion_np(_proper(info)))
+    world_to_proper = _quat_conj(_PROPER_WXYZ[convention])
     client_q = _conjugate_by(_quat_mul(world_to_proper, device_q), info.canonical_to_local)
     return device_p @ info.to_world, quat_wxyz_to_xyzw(client_q)
+
+
+def _points(positions) -> np.ndarray:
+    pos = _as_float(positions, "positions")
+    if pos.ndim < 1 or pos.shape[-1] != 3:
+        raise DeviceConventionError(f"positions must have shape (..., 3), got {pos.shape}")
+    return pos
 
 
 def position_to_convention(convention: str, positions) -> np.ndarray:
     """(...,3) [m] project-world positions -> (...,3) [m] in the client's reference axes."""
     info = convention_info(convention)
-    pos = _as_float(positions, "positions")
-    if pos.ndim < 1 or pos.shape[-1] != 3:
-        raise DeviceConventionError(f"positions must have shape (..., 3), got {pos.shape}")
-    return pos @ info.to_world  # to_world is orthogonal: its inverse is its transpose
+    return _points(positions) @ info.to_world  # to_world is orthogonal: its inverse is its transpose
 
 
 def position_from_convention(convention: str, positions) -> np.ndarray:
     """(...,3) [m] positions in the client's reference axes -> (...,3) [m] project world."""
     info = convention_info(convention)
-    pos = _as_float(positions, "positions")
-    if pos.ndim < 1 or pos.shape[-1] != 3:
-        raise DeviceConventionError(f"positions must have shape (..., 3), got {pos.shape}")
-    return pos @ info.to_world.T
+    return _points(positions) @ info.to_world.T
 
 
 def bone_rotations(convention: str, global_rotmats) -> np.ndarray:

@@ -58,7 +58,7 @@ class OnnxStepError(ValueError):
 
 def _quantize_name(quantize: bool | str) -> str:
     """``'none'`` or ``'int8'`` from ``quantize`` (False/True or either name)."""
-    name = {False: "none", True: "int8"}.get(quantize, quantize) if isinstance(quantize, bool) else quantize
+    name = ("int8" if quantize else "none") if isinstance(quantize, bool) else quantize
     if name not in QUANTIZE:
         raise OnnxStepError(f"quantize must be one of {', '.join(QUANTIZE)} (or False/True), got {quantize!r}")
     return name

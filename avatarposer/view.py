@@ -60,7 +60,7 @@ TRACKER_AXES_M = 0.15         # tracker frame axes, length
 STATUS_REFRESH_S = 0.5        # how often a LiveView refreshes its "frames received" text
 
 _BONES = np.array([(PARENTS[j], j) for j in range(1, NUM_JOINTS)])  # (21,2) parent, child
-_NECK = 12
+_NECK = PARENTS[HEAD]  # 12, the neck
 
 
 class ViewInputError(ValueError):
@@ -106,10 +106,12 @@ class _ServedView:
 
     @property
     def server(self) -> viser.ViserServer:
+        """The viser server, to add your own scene nodes."""
         return self._server
 
     @property
     def port(self) -> int:
+        """The port served on (the one viser took when ``port`` was in use or 0)."""
         return self._server.get_port()
 
     @property
@@ -259,6 +261,7 @@ class MotionView(_ServedView):
     # ---------------------------------------------------------------- API ---
     @property
     def num_frames(self) -> int:
+        """Frames of the motion."""
         return self._motion.num_frames
 
     @property
@@ -278,6 +281,7 @@ class MotionView(_ServedView):
 
     @property
     def playing(self) -> bool:
+        """True while playing."""
         return self._playing.is_set()
 
     def play(self) -> None:
@@ -288,6 +292,7 @@ class MotionView(_ServedView):
             self._playing.set()
 
     def pause(self) -> None:
+        """Stop playing at the current frame."""
         self._check_open()
         self._playing.clear()
         self._button.label = "Play"

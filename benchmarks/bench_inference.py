@@ -6,11 +6,11 @@ for ``StreamingPoser.step`` of the default model: the shipped checkpoint, whose 
 is part of the step):
 
 * the causal network alone on one new frame at batch 1: torch (``forward`` with a
-  ``KVCache``), streaming's numpy ``CausalStep`` while it exists, and the exported
-  ONNX step graph run by onnxruntime on one thread (``OnnxStep``, fp32 and int8);
+  ``KVCache``) and the exported ONNX step graph run by onnxruntime on one thread
+  (``OnnxStep``, fp32 and int8);
 * the arm IK alone on one frame ('fast' and the paper's 'adam');
 * ``StreamingPoser.step`` end to end (network, smoothing, root placement, fast IK) for
-  the faithful model and the default one, with each network step above;
+  the faithful model and the default one (which runs the int8 ``OnnxStep``);
 * offline throughput (``Predictor.predict`` on one long sequence), frames/s;
 * training step time at each model's preset batch (bfloat16 autocast as in
   ``train.py``), and per supervised frame.
@@ -21,7 +21,6 @@ import argparse
 import math
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -31,11 +30,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from avatarposer.features import TrackerSignals, tracker_features
 from avatarposer.ik import refine_arms, two_bone_ik
-from avatarposer.model import CausalAvatarPoser, Predictor, build_model, load_checkpoint
+from avatarposer.model import Predictor, build_model, load_checkpoint
 from avatarposer.motion import Motion
 from avatarposer.onnx_step import OnnxStep
 from avatarposer.skeleton import NEUTRAL_REST_JOINTS
-import avatarposer.streaming as streaming
 from avatarposer.streaming import StreamingPoser
 from avatarposer.train import MotionWindows, TrainConfig, pose_loss
 from timing import median_seconds
@@ -70,19 +68,19 @@ def _frames(signals: TrackerSignals, start: int = 60):
         t = t + 1 if t + 1 < len(signals.positions) else start
 
 
-def network_steps(model: CausalAvatarPoser) -> dict[str, object]:
-    """The one-frame network steps to time: callables ``(previous, rotations, positions)`` with ``reset()``."""
-    steps = {"onnxruntime fp32": OnnxStep(model, quantize="none"),
-             "onnxruntime int8": OnnxStep(model, quantize="int8")}
-    if hasattr(streaming, "CausalStep"):  # the numpy copy, while streaming.py still has it
-        steps["numpy CausalStep"] = streaming.CausalStep(model)
-    return steps
+def _on_frames(call, signals: TrackerSignals):
+    """A no-argument function running ``call(previous, rotations, positions)`` on the next frame of
+    ``signals``, after 60 warm-up frames (a full window of history)."""
+    frames = _frames(signals)
+    for _ in range(60):
+        call(*next(frames))
+    return lambda: call(*next(frames))
 
 
 def network_latency(signals: TrackerSignals, repeats: int) -> dict[str, float]:
     """Median seconds of the default network alone on one new frame after a full window of history."""
     model = build_model("default").eval()
-    steps = network_steps(model)
+    steps = {"onnxruntime fp32": OnnxStep(model, quantize="none"), "onnxruntime int8": OnnxStep(model, quantize="int8")}
     features = tracker_features(torch.as_tensor(signals.rotations), torch.as_tensor(signals.positions)).float()
     cache = model.new_cache()
     with torch.inference_mode():
@@ -94,34 +92,17 @@ def network_latency(signals: TrackerSignals, repeats: int) -> dict[str, float]:
         t = next(rows, None)
         model(features[None, t:t + 1] if t is not None else features[None, -1:], cache)
 
-    functions = {"torch (KVCache)": torch_step}
-    for name, step in steps.items():
-        frames = _frames(signals)
-        for _ in range(60):
-            step(*next(frames))
-        functions[name] = (lambda s, f: lambda: s(*next(f)))(step, frames)
+    functions = {"torch (KVCache)": torch_step, **{name: _on_frames(step, signals) for name, step in steps.items()}}
     return interleaved_medians(functions, repeats)
 
 
 def streaming_latency(signals: TrackerSignals, repeats: int) -> dict[str, float]:
     """Median seconds per ``StreamingPoser.step`` (network, smoothing, root, fast IK) after a full window:
-    the faithful model, and the shipped default model (with its output smoothing) as streaming.py runs
-    it and with each ONNX step."""
-    posers = {"faithful avatarposer": StreamingPoser(Predictor(build_model("avatarposer")), NEUTRAL_REST_JOINTS)}
-    default = load_checkpoint("default")
-    posers["default (streaming.py as is)"] = StreamingPoser(default, NEUTRAL_REST_JOINTS)
-    if not isinstance(getattr(posers["default (streaming.py as is)"], "_causal", None), OnnxStep):
-        for quantize in ("none", "int8"):  # until streaming.py runs OnnxStep itself
-            poser = StreamingPoser(default, NEUTRAL_REST_JOINTS)
-            poser._causal = OnnxStep(default.model, quantize=quantize)
-            posers[f"default + onnxruntime {'fp32' if quantize == 'none' else quantize}"] = poser
-    functions = {}
-    for name, poser in posers.items():
-        frames = _frames(signals)
-        for _ in range(60):
-            _, rotations, positions = next(frames)
-            poser.step(rotations, positions)
-        functions[name] = (lambda p, f: lambda: p.step(*next(f)[1:]))(poser, frames)
+    the faithful model, and the shipped default model (with its output smoothing and int8 ONNX step)."""
+    posers = {"faithful avatarposer": StreamingPoser(Predictor(build_model("avatarposer")), NEUTRAL_REST_JOINTS),
+              "default (shipped)": StreamingPoser(load_checkpoint("default"), NEUTRAL_REST_JOINTS)}
+    functions = {name: _on_frames(lambda _, rotations, positions, poser=poser: poser.step(rotations, positions), signals)
+                 for name, poser in posers.items()}
     return interleaved_medians(functions, repeats)
 
 
@@ -175,10 +156,9 @@ def main() -> None:
     ik = ik_latency(signals, repeats)
     stream = streaming_latency(signals, repeats)
     print("\ndefault network alone, one new frame at batch 1, 1 thread [ms]")
-    base = network.get("numpy CausalStep", network["torch (KVCache)"])
+    base = network["torch (KVCache)"]
     for name, seconds in network.items():
-        print(f"  {name:<28} {1e3 * seconds:7.3f}   ({seconds / base:.2f}x of "
-              f"{'numpy CausalStep' if 'numpy CausalStep' in network else 'torch'})")
+        print(f"  {name:<28} {1e3 * seconds:7.3f}   ({seconds / base:.2f}x of torch)")
     print(f"\narm IK alone, one frame [ms]: fast {1e3 * ik['fast']:.3f}   adam (paper, 5 steps) {1e3 * ik['adam']:.3f}")
     print("\nStreamingPoser.step end to end (network + smoothing + root + fast IK), 1 thread [ms]")
     faithful = stream["faithful avatarposer"]

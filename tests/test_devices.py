@@ -11,7 +11,7 @@ from avatarposer.rotations import (matrix_to_axis_angle_np, matrix_to_quaternion
 from avatarposer.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS, TRACKED_JOINTS
 
 torch.set_num_threads(1)
-DEVICE_CONVENTIONS = ("openxr", "webxr", "openvr", "unity")
+DEVICE_CONVENTIONS = D.DEVICE_CONVENTIONS
 
 
 def _random_motion(frames=40, seed=0) -> Motion:

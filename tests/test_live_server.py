@@ -4,6 +4,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import socket
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from avatarposer.live import protocol
 from avatarposer.live.server import BackgroundServer, LiveServer, RemoteHostError, check_host, is_loopback
 from avatarposer.model import Predictor, build_model
 from avatarposer.motion import Motion
-from avatarposer.rotations import axis_angle_to_matrix_np, matrix_to_quaternion_np, quat_wxyz_to_xyzw
+from avatarposer.rotations import axis_angle_to_matrix_np, matrix_to_quaternion_np, quat_wxyz_to_xyzw, quat_xyzw_to_wxyz
 from avatarposer.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
 from avatarposer.synthetic import synthetic_motion
 
@@ -267,7 +268,7 @@ def test_faulty_frames_are_flagged_and_finite(server):
 
 def test_device_convention_poses_come_with_bone_rotations(server, predictor):
     times, pos, quat = _walk_frames(0.3)
-    q_wxyz = np.roll(quat, 1, axis=-1)
+    q_wxyz = quat_xyzw_to_wxyz(quat)
     dev_p, dev_q = devices.joint_to_device_poses("unity", pos, q_wxyz, devices.DEFAULT_OFFSETS["quest"])
 
     async def scenario(c):
@@ -353,19 +354,12 @@ def test_auto_calibration_sends_a_new_ready_with_the_users_body(predictor):
     quat = quat_wxyz_to_xyzw(matrix_to_quaternion_np(sig.rotations))
 
     async def scenario(c):
-        first = await c.hello()
-        readies, poses = [], []
-        for i in range(len(sig.positions)):
-            await c.frame(i, i / 60, sig.positions[i], quat[i])
-            while True:
-                msg = await c.recv()
-                (readies if msg["type"] == "ready" else poses).append(msg)
-                if msg["type"] == "pose":
-                    break
-        return first, readies, poses
+        return await c.hello(), await _stream(c, 0, 0.0, sig.positions, quat)
 
     with BackgroundServer(LiveServer(predictor, port=0)) as running:
-        first, readies, poses = _run(running.url, scenario)
+        first, got = _run(running.url, scenario)
+    readies = [m for m in got if m["type"] == "ready"]
+    poses = [m for m in got if m["type"] == "pose"]
     assert first["calibration"] is None
     assert len(readies) == 1, "one calibration once standing still for a second"
     cal = readies[0]["calibration"]
@@ -567,10 +561,16 @@ def test_a_client_that_sends_without_reading_still_gets_every_reply(predictor, m
     assert sum(r["type"] == "error" for r in replies) == 6
 
 
+def _free_port() -> int:
+    """A loopback TCP port that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _serve_process(port: int, *args: str):
     """``avatarposer live serve --port PORT ARGS`` as a real process (its own session), once it accepts connections."""
     import os
-    import socket
     import subprocess
     import sys
     import time
@@ -594,8 +594,6 @@ def _serve_process(port: int, *args: str):
 
 def test_serve_command_runs_with_a_calibration_file_and_vmc(tmp_path, predictor):
     """``avatarposer live serve`` as a real process: ready carries the file's body, VMC bundles go out."""
-    import socket
-
     from pythonosc.osc_bundle import OscBundle
 
     from avatarposer.live import vmc
@@ -605,9 +603,7 @@ def test_serve_command_runs_with_a_calibration_file_and_vmc(tmp_path, predictor)
     cal = Calibration(floor_z=0.0, head_height=1.5, height=1.7, arm_span=None, body_scale=0.95,
                       rest_joints=shipped * 0.95, source="me")
     cal.save(tmp_path / "me.json")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = _free_port()
     receiver = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     receiver.bind(("127.0.0.1", 0))
     receiver.settimeout(30)
@@ -639,13 +635,10 @@ def test_serve_workers_share_the_port_and_stop_together():
     """``--workers 2``: two server processes on one port (SO_REUSEPORT); every client is served;
     SIGTERM to the parent stops both."""
     import os
-    import socket
     import subprocess
     import time
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = _free_port()
     proc = _serve_process(port, "--workers", "2")
     try:
         time.sleep(3.0)  # the second worker may bind a moment later

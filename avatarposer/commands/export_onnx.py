@@ -17,15 +17,17 @@ import numpy as np
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
+    from ..onnx_step import OPSET, OPSETS, QUANTIZE
+
     parser.add_argument("--checkpoint", default="default",
                         help="model checkpoint (.pt) or 'default' (the shipped causal model)")
     parser.add_argument("--out", type=Path, required=True, help="ONNX file to write (.onnx)")
-    parser.add_argument("--quantize", choices=("int8", "none"), default="int8",
+    parser.add_argument("--quantize", choices=QUANTIZE, default="int8",
                         help="int8: int8 weights in the transformer blocks, for onnxruntime on CPUs (default); "
                              "none: float32 throughout, for engines without integer matrix products "
                              "(e.g. Unity Sentis)")
-    parser.add_argument("--opset", type=int, choices=(15, 16, 17), default=17,
-                        help="ONNX opset (default 17; 15 for engines that stop there, e.g. Unity Sentis 2.1)")
+    parser.add_argument("--opset", type=int, choices=OPSETS, default=OPSET,
+                        help=f"ONNX opset (default {OPSET}; 15 for engines that stop there, e.g. Unity Sentis 2.1)")
 
 
 CHECK_FRAMES = 120  # synthetic walk frames of the check: more than the window, so the cache wraps

@@ -42,6 +42,7 @@ from .. import devices
 from ..fk import forward_kinematics_np
 from ..rotations import matrix_to_axis_angle_np
 from ..skeleton import NUM_JOINTS
+from ..streaming import STATUSES  # the statuses of a pose reply
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 64 * 1024  # larger messages are answered with an error
@@ -54,8 +55,8 @@ MAX_RATE = 1000.0  # [Hz] accepted hello rates: (0, MAX_RATE]
 MAX_ABS_VALUE = 1.0e4
 DECIMALS = 7  # numbers in replies are rounded to 1e-7 (m, rad): shorter messages, far below tracker noise
 
-# Wire names of the trackers, in the order of ``devices.device_to_joint_poses`` (head, left, right).
-TRACKERS: tuple[str, ...] = ("head", "left_wrist", "right_wrist")
+# Wire names of the trackers: those of ``devices.device_to_joint_poses`` (head, left, right).
+TRACKERS: tuple[str, ...] = devices.TRACKERS
 POSITION_KEYS: tuple[str, ...] = ("x", "y", "z")
 ROTATION_KEYS: tuple[str, ...] = ("x", "y", "z", "w")  # quaternion xyzw, as OpenXR/WebXR/Unity write it
 TRACKER_KEYS: tuple[str, ...] = ("position", "rotation", "lost")
@@ -68,8 +69,6 @@ CLIENT_MESSAGES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "reset": (("type",), ()),
 }
 SERVER_MESSAGES: tuple[str, ...] = ("ready", "pose", "error")
-# Statuses of a pose reply: those of ``streaming.STATUSES``.
-STATUSES: tuple[str, ...] = ("ok", "degraded", "lost", "reset")
 
 
 class ProtocolError(ValueError):

@@ -37,7 +37,7 @@ from ..fk import forward_kinematics_np
 from ..metrics import position_metrics
 from ..motion import Motion
 from ..resample import motion_at_times, resample_tracker_signals
-from ..rotations import axis_angle_to_matrix_np, matrix_to_quaternion_np, quat_wxyz_to_xyzw
+from ..rotations import axis_angle_to_matrix_np, matrix_to_quaternion_np
 from ..skeleton import NUM_JOINTS
 from . import protocol
 
@@ -114,14 +114,17 @@ class ReplayReport:
 
     @property
     def p50_ms(self) -> float:
+        """Median round trip [ms]."""
         return self.latency(50)
 
     @property
     def p99_ms(self) -> float:
+        """99th-percentile round trip [ms]."""
         return self.latency(99)
 
     @property
     def max_ms(self) -> float:
+        """Longest round trip [ms]."""
         return self.latency(100)
 
     def summary(self) -> str:
@@ -160,7 +163,7 @@ def prepare_frames(signals: TrackerSignals, *, rate: float | None = None, conven
         convention: the client's convention (``devices.CONVENTIONS``).
         device: the device family whose default offsets turn joint poses into device poses.
     """
-    if tuple(signals.joints) != (15, 20, 21):
+    if tuple(signals.joints) != devices.TRACKER_JOINTS:
         raise ValueError(f"replay needs the head and wrist trackers (joints 15, 20, 21), got {tuple(signals.joints)}")
     if convention not in devices.CONVENTIONS:
         raise ValueError(f"unknown convention {convention!r}; choose one of {', '.join(devices.CONVENTIONS)}")
@@ -184,10 +187,8 @@ def prepare_frames(signals: TrackerSignals, *, rate: float | None = None, conven
     quat_wxyz = matrix_to_quaternion_np(rotations)
     positions = np.where(lost[..., None], np.nan, positions)
     quat_wxyz = np.where(lost[..., None], np.nan, quat_wxyz)
-    if convention == "world":
-        out_p, out_q = positions, quat_wxyz_to_xyzw(quat_wxyz)
-    else:
-        out_p, out_q = devices.joint_to_device_poses(convention, positions, quat_wxyz, devices.DEFAULT_OFFSETS[device])
+    offsets = None if convention == "world" else devices.DEFAULT_OFFSETS[device]  # "world" sends the joint poses
+    out_p, out_q = devices.joint_to_device_poses(convention, positions, quat_wxyz, offsets)
     return ReplayFrames(np.asarray(times, np.float64), np.asarray(out_p, np.float64), np.asarray(out_q, np.float64),
                         convention, device, nominal, float(source_times[0]))
 

@@ -33,7 +33,7 @@ from typing import Callable
 import numpy as np
 
 from .. import devices
-from ..features import TrackerSignals, tracked_joints
+from ..features import TrackerSignals
 from ..fk import forward_kinematics_np
 from ..model import Predictor
 from ..motion import DEFAULT_FPS
@@ -137,8 +137,6 @@ class LiveServer:
         if predictor.num_inputs != len(protocol.TRACKERS):
             raise ValueError(f"the live server drives {len(protocol.TRACKERS)}-input models (head and wrists); "
                              f"this checkpoint takes {predictor.num_inputs} inputs")
-        if tracked_joints(predictor.num_inputs) != (15, 20, 21):
-            raise ValueError("the live server expects trackers ordered head, left wrist, right wrist")
         self.predictor = predictor
         self.host, self.requested_port = host, int(port)
         self.calibration = calibration
@@ -174,6 +172,7 @@ class LiveServer:
 
     @property
     def url(self) -> str:
+        """``ws://host:port`` of the listening socket (IPv6 hosts in brackets)."""
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"ws://{host}:{self.port}"
 
@@ -304,7 +303,6 @@ class _Connection:
             self.avatar.offsets = file_offsets if file_offsets is not None else devices.DEFAULT_OFFSETS[item.device]
             self.poser = StreamingPoser(self.server.predictor, self.avatar.rest_joints, self.server.ik,
                                         body_scale=self.avatar.body_scale)
-            self.buffer.clear()
             self.buffer = collections.deque(maxlen=max(int(CALIBRATION_BUFFER_SECONDS * item.rate) + 1, 2))
             self.first_time = self.last_try = self.request = None
             await self._ready()
@@ -343,7 +341,7 @@ class _Connection:
         positions = np.stack([f[1] for f in frames])
         rotations = quaternion_to_matrix_np(np.stack([f[2] for f in frames]))
         keep = np.concatenate([[True], times[1:] > np.maximum.accumulate(times)[:-1]])  # strictly increasing
-        signals = TrackerSignals(rotations[keep], positions[keep], tracked_joints(3), float(self.hello.rate),
+        signals = TrackerSignals(rotations[keep], positions[keep], devices.TRACKER_JOINTS, float(self.hello.rate),
                                  times=times[keep])
         offsets = self.avatar.offsets
         device = self.hello.convention != "world"
@@ -471,6 +469,7 @@ class BackgroundServer:
 
     @property
     def url(self) -> str:
+        """The running server's ``ws://host:port``."""
         return self.server.url
 
     def close(self) -> None:

@@ -76,6 +76,7 @@ BONE_ADDRESS = "/VMC/Ext/Bone/Pos"
 OK_ADDRESS = "/VMC/Ext/OK"
 TIME_ADDRESS = "/VMC/Ext/T"
 ROOT_NAME = "root"  # fixed by the protocol
+_PARENT_OR_SELF = [0, *PARENTS[1:]]  # the Hips (root joint) is its own parent here
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,15 +103,17 @@ def vmc_pose(local_rotmats: np.ndarray, trans: np.ndarray, rest_joints: np.ndarr
         rest_joints: (22,3) [m] rest joints (SMPL body frame).
         fk: the pose's ``fk.forward_kinematics_np`` result (positions, global rotations) when
             already computed.
+
+    Returns:
+        the :class:`VmcPose` (Unity axes, relative to the T-pose).
     """
     positions, global_rotmats = fk if fk is not None else forward_kinematics_np(local_rotmats, trans, rest_joints)
     world_q = devices.bone_rotations("unity", global_rotmats)  # (22,4) xyzw, identity for a T-pose facing +z
     world_p = devices.position_to_convention("unity", positions)  # (22,3)
     world = Rotation.from_quat(world_q)
-    parents = [0, *PARENTS[1:]]
-    parent = Rotation.from_quat(world_q[parents])
-    local_q = (parent.inv() * world).as_quat()
-    local_p = parent.inv().apply(world_p - world_p[parents])
+    to_parent = Rotation.from_quat(world_q[_PARENT_OR_SELF]).inv()
+    local_q = (to_parent * world).as_quat()
+    local_p = to_parent.apply(world_p - world_p[_PARENT_OR_SELF])
     local_q[0], local_p[0] = world_q[0], world_p[0]  # Hips: relative to the root, the identity at the origin
     local_q = local_q / np.linalg.norm(local_q, axis=-1, keepdims=True)
     local_q = np.where(local_q[:, 3:] < 0, -local_q, local_q)
