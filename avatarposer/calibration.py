@@ -45,7 +45,8 @@ from scipy.spatial.transform import Rotation
 
 from .atomic import write_text
 from .rotations import geodesic_angle_np
-from .skeleton import BODY_TO_WORLD, FOOT_JOINTS, HEAD, LEFT_WRIST, NEUTRAL_REST_JOINTS, NUM_JOINTS, RIGHT_WRIST
+from .skeleton import (BODY_TO_WORLD, FOOT_JOINTS, HEAD, LEFT_ARM, LEFT_WRIST, NEUTRAL_REST_JOINTS, NUM_JOINTS,
+                       RIGHT_ARM, RIGHT_WRIST, SOLE_BELOW_TOE)
 
 if TYPE_CHECKING:  # devices.py imports nothing from here; imported lazily so this module loads on its own
     from .devices import DeviceOffsets
@@ -53,17 +54,17 @@ if TYPE_CHECKING:  # devices.py imports nothing from here; imported lazily so th
     from .motion import Motion
 
 __all__ = [
-    "Calibration", "CalibrationError", "calibrate", "calibrate_offsets", "measure_head_ratios",
-    "rest_head_height", "scale_skeleton", "sole_clearance",
+    "Calibration", "CalibrationError", "arm_factor_from_reach", "calibrate", "calibrate_offsets",
+    "measure_head_ratios", "measure_standing_head_height", "rest_head_height", "scale_arms", "scale_skeleton",
+    "sole_clearance", "true_body_scale",
     "STANDING_HEAD_RATIO", "HEAD_JOINT_FRACTION", "SOLE_BELOW_TOE", "MAX_HEAD_SPEED", "MAX_WRIST_SPEED",
     "MAX_HEAD_TILT_DEG", "UPRIGHT_HEAD_RATIO",
 ]
 
 # ------------------------------------------------------------- constants ---
-# Sole of the foot below the lowest foot joint [m] for the neutral skeleton, scaled by the
-# head-to-toe joint span for others: the MuJoCo humanoid's foot boxes (mjcf/humanoid.py,
-# ``_FOOT["sole_below_toe"]``) put the sole 3 cm under SMPL's toe joint.
-SOLE_BELOW_TOE = 0.03
+# SOLE_BELOW_TOE (skeleton.py, re-exported here): the sole of the foot below the lowest foot
+# joint [m] for the neutral skeleton, scaled by the head-to-toe joint span for others; the
+# MuJoCo humanoid's foot boxes (mjcf/humanoid.py) use the same value.
 
 # Standing head joint height / T-pose rest head joint height, both above the sole.
 # Measured with ``measure_head_ratios`` on all 2612 training clips of the built
@@ -132,7 +133,7 @@ HEAD_SOURCES = ("standing", "moving", "height")
 CALIBRATION_FORMAT, CALIBRATION_VERSION = "avatarposer-calibration", 1
 _KEYS = ("format", "version", "floor_z", "head_height", "height", "arm_span", "body_scale", "rest_joints",
          "offsets", "residuals", "source", "floor_source", "head_source")
-_ARMS = ((13, 16, 18, LEFT_WRIST), (14, 17, 19, RIGHT_WRIST))  # collar, shoulder, elbow, wrist per side
+_ARMS = ((13, *LEFT_ARM), (14, *RIGHT_ARM))  # collar, shoulder, elbow, wrist per side
 
 
 class CalibrationError(ValueError):
@@ -249,11 +250,14 @@ def arm_factor_from_reach(local_rotmats: np.ndarray, trans: np.ndarray, rest_joi
         trans: (T,3) [m] its translation.
         rest_joints: (22,3) [m] its skeleton.
         hand_targets: (T,2,3) [m] the left and right wrist trackers.
+
+    Returns:
+        The factor for :func:`scale_arms`, clipped to [1, ``ARM_SCALE_RANGE[1]``].
     """
     from .fk import forward_kinematics_np
 
     rest = _check_rest(rest_joints, "rest_joints")
-    shoulders = forward_kinematics_np(local_rotmats, trans, rest)[0][:, [16, 17]]
+    shoulders = forward_kinematics_np(local_rotmats, trans, rest)[0][:, [s for _, s, _, _ in _ARMS]]
     need = np.percentile(np.linalg.norm(hand_targets - shoulders, axis=-1), REACH_PERCENTILE, axis=0)
     length = np.array([np.linalg.norm(rest[e] - rest[s]) + np.linalg.norm(rest[w] - rest[e])
                        for _, s, e, w in _ARMS])
@@ -301,7 +305,7 @@ class Calibration:
             value = getattr(self, name)
             if value is None and name == "arm_span":
                 continue
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+            if not _is_real(value):
                 raise CalibrationError(f"{where}: {name} must be a number, got {value!r}")
             value = float(value)
             if not math.isfinite(value):
@@ -319,8 +323,7 @@ class Calibration:
         if not isinstance(self.residuals, dict):
             raise CalibrationError(f"{where}: residuals must be an object of name: number, got {self.residuals!r}")
         for key, value in self.residuals.items():
-            if (not isinstance(key, str) or isinstance(value, bool)
-                    or not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value)):
+            if not (isinstance(key, str) and _is_real(value) and math.isfinite(value)):
                 raise CalibrationError(f"{where}: residual {key!r} must be a finite number, got {value!r}")
         self.residuals = {k: float(v) for k, v in self.residuals.items()}
         if not isinstance(self.source, str):
@@ -417,6 +420,11 @@ def _json_text(value, indent: str = "") -> str:
     return json.dumps(value, allow_nan=False)
 
 
+def _is_real(value) -> bool:
+    """True for a real number (Python or numpy int or float, not a bool)."""
+    return isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
+
+
 def _is_numeric(value) -> bool:
     """True for a (nested) list/array of real numbers (no strings, bools or None)."""
     try:
@@ -439,7 +447,7 @@ def _stride_speed(positions: np.ndarray, times: np.ndarray, rotations: np.ndarra
         (NaN where there is none), and the angular speed likewise (or None).
     """
     n = len(times)
-    later = np.searchsorted(times, times + SPEED_STRIDE - 1e-9)
+    later = _stride_ends(times)
     valid = later < n
     later = np.minimum(later, n - 1)
     dt = np.where(valid, times[later] - times, np.nan).reshape(n, *([1] * (positions.ndim - 2)))
@@ -448,6 +456,11 @@ def _stride_speed(positions: np.ndarray, times: np.ndarray, rotations: np.ndarra
     if rotations is not None:
         angular = np.degrees(geodesic_angle_np(rotations[later], rotations)) / dt
     return speed, angular
+
+
+def _stride_ends(times: np.ndarray) -> np.ndarray:
+    """(T,) index of the first frame at least ``SPEED_STRIDE`` after each of (T,) ``times`` [s] (T where none)."""
+    return np.searchsorted(times, times + SPEED_STRIDE - 1e-9)
 
 
 def _tilt_deg(rotations: np.ndarray) -> np.ndarray:
@@ -491,6 +504,7 @@ def _windows(times: np.ndarray, seconds: float, head_speed, wrist_speed, tilt) -
     n = len(times)
     ends = np.searchsorted(times, times + seconds, side="right")
     step = max(1, int(round(seconds / 10 * n / max(times[-1] - times[0], 1e-9))))
+    stride_ends = _stride_ends(times)
     out = []
     for i in range(0, n, step):
         stop = ends[i]
@@ -501,7 +515,7 @@ def _windows(times: np.ndarray, seconds: float, head_speed, wrist_speed, tilt) -
         hs, ws = head_speed[i:stop], wrist_speed[i:stop]
         keep = np.isfinite(hs) & np.isfinite(ws)
         # Only speeds measured inside the window count (a stride crossing its end does not).
-        keep &= np.searchsorted(times, times[i:stop] + SPEED_STRIDE - 1e-9) < stop
+        keep &= stride_ends[i:stop] < stop
         if keep.sum() < 2 or not np.isfinite(tilt[i:stop]).all():
             continue
         out.append(_Window(i, stop, float(times[i]), float(hs[keep].mean()), float(ws[keep].mean()),
@@ -514,11 +528,6 @@ def _tracker_index(signals: "TrackerSignals", joint: int) -> int:
         raise CalibrationError(f"calibration needs trackers on the head and both wrists (SMPL joints 15, 20, 21), "
                                f"got joints {tuple(signals.joints)}")
     return list(signals.joints).index(joint)
-
-
-def _frame_times(signals: "TrackerSignals") -> np.ndarray:
-    times = getattr(signals, "times", None)
-    return np.arange(len(signals.positions)) / signals.fps if times is None else np.asarray(times, np.float64)
 
 
 def _residual_text(res: dict[str, float]) -> str:
@@ -577,7 +586,7 @@ def calibrate(signals: "TrackerSignals", template_rest: np.ndarray, *, floor_z: 
         raise CalibrationError(f"{source}: floor_z must be a finite number of metres, got {floor_z}")
     if search_seconds is not None and not search_seconds > 0:
         raise CalibrationError(f"{source}: search_seconds must be > 0 or None, got {search_seconds}")
-    times = _frame_times(signals)
+    times = signals.frame_times()
     n = len(times) if search_seconds is None else int(np.searchsorted(times, times[0] + search_seconds, "right"))
     times, pos, rot = times[:n], signals.positions[:n], signals.rotations[:n]
     if not window_seconds > 0:
@@ -644,8 +653,8 @@ def calibrate(signals: "TrackerSignals", template_rest: np.ndarray, *, floor_z: 
             f"crouching, or is the floor elsewhere? give the floor height or the user's height")
     scale = _uniform_scale(rest, head_height, template_head_height)
 
-    arm_span = _arm_span(times, pos, rot, speed, (head_i, left_i, right_i), rest * scale, window_seconds,
-                         max_head_speed, residuals)
+    arm_span = _arm_span(times, pos, rot, head_speed, wrist_speed, (head_i, left_i, right_i), rest * scale,
+                         window_seconds, max_head_speed, residuals)
     try:
         user_rest = scale_skeleton(rest, head_height, arm_span, template_head_height)
     except CalibrationError as exc:  # an implausible span
@@ -688,7 +697,8 @@ def _floor_from_controller(times, pos, rot, speed, angular, wrists, head_z, offs
     return float(np.median(z)) - GRIP_HEIGHT_ON_FLOOR
 
 
-def _arm_span(times, pos, rot, speed, trackers, rest, window_seconds, max_head_speed, residuals) -> float | None:
+def _arm_span(times, pos, rot, head_speed, wrist_speed, trackers, rest, window_seconds, max_head_speed,
+              residuals) -> float | None:
     """T-pose or A-pose arm span [m] of the stillest such window, or None; adds ``arm_*`` residuals.
 
     ``rest`` is the template uniformly scaled to the user; its shoulders, hung from
@@ -710,8 +720,7 @@ def _arm_span(times, pos, rot, speed, trackers, rest, window_seconds, max_head_s
           & (elevation >= APOSE_MIN_ELEVATION_DEG) & (elevation <= TPOSE_MAX_ELEVATION_DEG)
           & (reach >= ARM_MIN_EXTENSION * rest_reach)).all(1)
     ok &= np.abs(elevation[:, 0] - elevation[:, 1]) <= ARM_MAX_ASYMMETRY_DEG
-    wrist_speed = np.maximum(speed[:, left_i], speed[:, right_i])
-    candidates = [w for w in _windows(times, window_seconds, speed[:, head_i], wrist_speed, np.zeros(len(times)))
+    candidates = [w for w in _windows(times, window_seconds, head_speed, wrist_speed, np.zeros(len(times)))
                   if ok[w.start:w.stop].all() and w.head_speed <= max_head_speed and w.wrist_speed <= ARM_MAX_WRIST_SPEED]
     if not candidates:
         return None

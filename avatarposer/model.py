@@ -587,8 +587,7 @@ class Predictor:
             raise ValueError("need at least 2 tracker frames (features use the previous frame)")
         rot = torch.as_tensor(signals.rotations, dtype=torch.float32)
         pos = torch.as_tensor(signals.positions, dtype=torch.float32)
-        if not (np.isfinite(body_scale) and 0.3 <= body_scale <= 3.0):
-            raise ValueError(f"body_scale must be in [0.3, 3], got {body_scale}")
+        check_body_scale(body_scale)
         local = self.predict(tracker_features(rot, pos / body_scale))
         if self.smoothing is not None:
             local = torch.from_numpy(RotationSmoother(self.smoothing)(local.numpy())).float()
@@ -603,6 +602,17 @@ class Predictor:
         local = refine_arms(local, trans, rest, hands, ik)
         return Motion(matrix_to_axis_angle(local.double()).numpy(), trans.double().numpy(), np.asarray(rest_joints),
                       signals.fps, f"{self.name} prediction (ik={ik})")
+
+
+BODY_SCALE_RANGE = (0.3, 3.0)  # a user's size over the training body's, outside it: not a person
+
+
+def check_body_scale(body_scale: float) -> float:
+    """``body_scale`` as a float; ValueError unless finite and within ``BODY_SCALE_RANGE``."""
+    low, high = BODY_SCALE_RANGE
+    if not (np.isfinite(body_scale) and low <= body_scale <= high):
+        raise ValueError(f"body_scale must be in [{low:g}, {high:g}], got {body_scale}")
+    return float(body_scale)
 
 
 def root_translation(local_rotmats: torch.Tensor, head_positions: torch.Tensor, rest_joints: torch.Tensor) -> torch.Tensor:

@@ -79,8 +79,8 @@ def predict_from_trackers(predictor: Predictor, signals: TrackerSignals, calibra
                                 source="measured from the log (automatic)",
                                 template_head_height=predictor.training_head_height)
     signals = floor_relative(signals, calibration.floor_z)
-    times = signals.frame_times()
     resampled = resample_tracker_signals(signals, DEFAULT_FPS)
+    times = resampled.source_times
     rest = calibration.rest_joints
     motion60 = predictor.predict_motion(resampled.signals, rest, ik=ik, body_scale=calibration.body_scale)
     motion = motion_at_times(motion60, times, start=float(resampled.times[0]))
@@ -88,15 +88,15 @@ def predict_from_trackers(predictor: Predictor, signals: TrackerSignals, calibra
     joints = list(signals.joints)
     local = torch.as_tensor(motion.local_rotmats())
     pos = torch.as_tensor(signals.positions)
-    trans = root_translation(local, pos[:, joints.index(HEAD)], torch.as_tensor(rest))
-    hands = pos[:, [joints.index(LEFT_WRIST), joints.index(RIGHT_WRIST)]]
+    head, hands = pos[:, joints.index(HEAD)], pos[:, [joints.index(LEFT_WRIST), joints.index(RIGHT_WRIST)]]
+    trans = root_translation(local, head, torch.as_tensor(rest))
     if calibration.arm_span is None:  # no T-pose measured the arms: make them reach the controllers
         factor = arm_factor_from_reach(local.numpy(), trans.numpy(), rest, hands.numpy())
         if factor > 1.0:
             rest = scale_arms(rest, factor)
             calibration = dataclasses.replace(calibration, rest_joints=rest, residuals={
                 **calibration.residuals, "arm_factor_from_reach": factor})
-            trans = root_translation(local, pos[:, joints.index(HEAD)], torch.as_tensor(rest))
+            trans = root_translation(local, head, torch.as_tensor(rest))
     local = refine_arms(local, trans, torch.as_tensor(rest), hands, "fast" if ik == "adam" else ik)
     motion = Motion(matrix_to_axis_angle_np(local.numpy()), trans.numpy(), rest, motion.fps,
                     f"{motion60.source}, at the input timestamps")

@@ -155,11 +155,11 @@ def _interpolate_positions(src_t: np.ndarray, values: np.ndarray, out_t: np.ndar
 
 def _interpolate_rotations(src_t: np.ndarray, rotations: Rotation, out_t: np.ndarray) -> Rotation:
     """(T,) rotations at (N,) times: RotationSpline for T >= 4, else (or where it fails) slerp."""
-    i, w = _locate(src_t, out_t)
     if len(src_t) >= _MIN_SPLINE_SAMPLES:
         out = RotationSpline(src_t, rotations)(out_t)
         if np.isfinite(out.as_quat()).all():
             return out
+    i, w = _locate(src_t, out_t)
     return _slerp(rotations[i], rotations[i + 1], w)
 
 

@@ -68,6 +68,10 @@ FOOT_JOINTS: tuple[int, ...] = (7, 8, 10, 11)  # ankles and toes ("foot" in SMPL
 LEFT_ARM: tuple[int, ...] = (16, 18, 20)  # shoulder, elbow, wrist
 RIGHT_ARM: tuple[int, ...] = (17, 19, 21)
 
+# [m] the sole of the foot below the lowest foot joint (SMPL's toe joint sits inside the foot), for the
+# neutral skeleton; scaled with body size. Shared by the MuJoCo humanoid's feet and calibration's floor.
+SOLE_BELOW_TOE = 0.03
+
 # Body frame (y up, +z forward) -> world (z up): +90 deg about x.
 BODY_TO_WORLD = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 

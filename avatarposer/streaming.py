@@ -24,21 +24,20 @@ window in torch every step. Root placement and arm IK run in numpy.
 from __future__ import annotations
 
 import collections
+import dataclasses
 
 import numpy as np
 import torch
-
-import dataclasses
-
 from scipy.spatial.transform import Rotation
 
-from .features import is_rotation, tracked_joints, tracker_features
+from .features import MAX_POSITION, is_rotation, tracked_joints, tracker_features
 from .ik import IK_METHODS, two_bone_ik
-from .model import HEAD_CHAIN, CausalAvatarPoser, Predictor, RotationSmoother, pose_from_6d
+from .model import HEAD_CHAIN, CausalAvatarPoser, Predictor, RotationSmoother, check_body_scale, pose_from_6d
 from .motion import DEFAULT_FPS
 from .onnx_step import OnnxStep
+from .resample import GAP_SECONDS  # a longer pause between frames is a gap: no interpolation across it
 from .rotations import geodesic_angle_np, matrix_to_axis_angle_np, quaternion_to_matrix_np
-from .skeleton import BODY_TO_WORLD, FOOT_JOINTS, HEAD, JOINT_NAMES, LEFT_WRIST, NUM_JOINTS, PARENTS, RIGHT_WRIST
+from .skeleton import BODY_TO_WORLD, FOOT_JOINTS, HEAD, JOINT_NAMES, LEFT_WRIST, NUM_JOINTS, RIGHT_WRIST, Skeleton
 
 # Statuses of a pushed frame (StreamPose.status):
 #   ok        every tracker valid; the pose is predicted from this frame.
@@ -52,7 +51,6 @@ from .skeleton import BODY_TO_WORLD, FOOT_JOINTS, HEAD, JOINT_NAMES, LEFT_WRIST,
 #             over HOLD_SECONDS, or the first good frame after a loss over HOLD_SECONDS.
 STATUSES = ("ok", "degraded", "lost", "reset")
 HOLD_SECONDS = 0.5  # the last good pose is held this long, then the stream resets
-GAP_SECONDS = 0.1  # a longer pause between frames is a gap (velocities restart)
 JUMP_METRES = 0.5  # a tracker that moves further in one frame jumped (a glitch, or a recentre)
 RECENTRE_SHAPE_METRES = 0.1  # all trackers jumping with their distances kept to this is a recentre
 MAX_HEAD_TURN = np.radians(60.0)  # a head turn beyond this in one frame is a recentre (no neck turns that fast)
@@ -60,7 +58,6 @@ MAX_HEAD_TURN = np.radians(60.0)  # a head turn beyond this in one frame is a re
 MAX_TRACKER_SPEED = 5.0  # [m/s] fast hand motion
 MAX_HEAD_TURN_SPEED = np.radians(600.0)  # [rad/s] fast head turns
 QUATERNION_NORM_TOLERANCE = 0.01  # |1 - |q|| beyond this is reported (and normalised)
-MAX_POSITION_METRES = 1e3
 
 
 @dataclasses.dataclass
@@ -129,13 +126,10 @@ class StreamingPoser:
 
     def set_skeleton(self, rest_joints: np.ndarray, body_scale: float = 1.0) -> None:
         """Use another avatar skeleton (22,3) [m] and body scale from now on (e.g. after calibration)."""
-        rest = np.asarray(rest_joints, dtype=np.float64)
-        if rest.shape != (NUM_JOINTS, 3) or not np.isfinite(rest).all():
-            raise ValueError(f"rest_joints must have shape (22, 3) and be finite, got {rest.shape}")
-        if not (np.isfinite(body_scale) and 0.3 <= body_scale <= 3.0):
-            raise ValueError(f"body_scale must be in [0.3, 3], got {body_scale}")
-        self.rest_joints, self.body_scale = rest, float(body_scale)
-        self._offsets = rest - rest[[0, *PARENTS[1:]]]
+        skeleton = Skeleton(rest_joints, "StreamingPoser")  # checks shape and finiteness
+        check_body_scale(body_scale)
+        self.rest_joints, self.body_scale = skeleton.rest_joints, float(body_scale)
+        self._offsets = skeleton.offsets  # (22,3) [m] each joint minus its parent (row 0: the rest pelvis)
 
     def reset(self) -> None:
         """Forget all past frames (start a new stream)."""
@@ -252,14 +246,14 @@ class StreamingPoser:
             t0, r0, p0 = self._good
             dt = time - t0  # since the last good frame
             extra = max(dt - 1.0 / DEFAULT_FPS, 0.0)  # missed frames since the last good one
-            jumped = np.linalg.norm(positions - p0, axis=-1) > JUMP_METRES + MAX_TRACKER_SPEED * extra
+            jump = np.linalg.norm(positions - p0, axis=-1)
+            jumped = jump > JUMP_METRES + MAX_TRACKER_SPEED * extra
             turn = float(geodesic_angle_np(r0[self._head], rotations[self._head]))
             turned = turn > MAX_HEAD_TURN + MAX_HEAD_TURN_SPEED * extra
             if dt > HOLD_SECONDS:
                 self._restart_model()
                 status, messages = "reset", [f"gap of {1000 * dt:.0f} ms", *messages]
             elif silence <= GAP_SECONDS and (jumped.any() or turned):
-                jump = np.linalg.norm(positions - p0, axis=-1)
                 shape0 = np.linalg.norm(p0[:, None] - p0[None], axis=-1)
                 shape = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
                 rigid = np.abs(shape - shape0).max() < RECENTRE_SHAPE_METRES
@@ -301,7 +295,7 @@ class StreamingPoser:
                 notes[i] = "has NaN or inf values"
             elif not norms[i] >= 1e-6:
                 notes[i] = "has a zero quaternion"
-            elif np.abs(positions[i]).max() > MAX_POSITION_METRES:
+            elif np.abs(positions[i]).max() > MAX_POSITION:
                 notes[i] = f"is {np.abs(positions[i]).max():.3g} m away"
             else:
                 if abs(norms[i] - 1) > QUATERNION_NORM_TOLERANCE:

@@ -38,7 +38,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from avatarposer.skeleton import FOOT_JOINTS, JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS, Skeleton
+from avatarposer.skeleton import FOOT_JOINTS, JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS, SOLE_BELOW_TOE, Skeleton
 
 
 def _depth_first(j: int = 0) -> list[int]:
@@ -65,7 +65,8 @@ _RADIUS = {
 }
 # Foot boxes of the neutral skeleton [m]: half width (x), sole depth under the toe joint,
 # heel behind the ankle (-z), toe length in front of the toe joint (+z), toe half height.
-_FOOT = {"half_width": 0.048, "sole_below_toe": 0.03, "heel": 0.07, "toe_length": 0.06, "toe_half_height": 0.025}
+_FOOT = {"half_width": 0.048, "sole_below_toe": SOLE_BELOW_TOE, "heel": 0.07, "toe_length": 0.06,
+         "toe_half_height": 0.025}
 # Ball joint range [deg] (largest rotation angle from the rest pose); hinges use +- this per axis.
 _RANGE_DEG = {
     "left_hip": 140, "right_hip": 140, "spine1": 60, "left_knee": 160, "right_knee": 160, "spine2": 45,

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..calibration import (HEAD_JOINT_FRACTION, MAX_HEAD_SPEED, MAX_HEAD_TILT_DEG, MAX_WRIST_SPEED, Calibration,
-                           calibrate, rest_head_height)
+from ..calibration import (HEAD_JOINT_FRACTION, MAX_HEAD_SPEED, MAX_HEAD_TILT_DEG, MAX_WRIST_SPEED,
+                           TPOSE_MAX_ELEVATION_DEG, Calibration, calibrate, rest_head_height)
 
 _FLOOR_HOW = {"controller": "a controller lying on the floor", "given": "--floor", "height": "from --height",
               "default": "not measured: z = 0 (stage space); use --floor or put a controller on the floor"}
@@ -61,9 +61,12 @@ def template_rest_joints(template: str) -> tuple[np.ndarray, float | None, str]:
 
 def _report(calib: Calibration, template_name: str, template_rest: np.ndarray) -> str:
     r = calib.residuals
-    arm = ("not measured (no still T- or A-pose)" if calib.arm_span is None else
-           f"{calib.arm_span:.3f} m, wrist to wrist ({'T' if abs(r['arm_elevation_deg']) <= 15 else 'A'}-pose at "
-           f"{r['arm_window_start_s']:.2f} s, arms {r['arm_elevation_deg']:+.0f} deg from level)")
+    if calib.arm_span is None:
+        arm = "not measured (no still T- or A-pose)"
+    else:
+        pose = "T" if abs(r["arm_elevation_deg"]) <= TPOSE_MAX_ELEVATION_DEG else "A"
+        arm = (f"{calib.arm_span:.3f} m, wrist to wrist ({pose}-pose at {r['arm_window_start_s']:.2f} s, "
+               f"arms {r['arm_elevation_deg']:+.0f} deg from level)")
     head_how = {"standing": f"standing still from {r['window_start_s']:.2f} s",
                 "moving": "estimated from the upright head of a capture that never stands still",
                 "height": f"{HEAD_JOINT_FRACTION:g} x --height"}[calib.head_source]
