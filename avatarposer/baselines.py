@@ -397,7 +397,7 @@ class GRUBaseline:
         path = Path(path)
         with atomic_path(path) as tmp:
             torch.save({"config": dataclasses.asdict(self.config), "state_dict": self.net.state_dict(),
-                        "mean": self.mean, "std": self.std, "steps": self.steps}, tmp)
+                        "mean": torch.as_tensor(self.mean), "std": torch.as_tensor(self.std), "steps": self.steps}, tmp)
         return path
 
     @classmethod
@@ -407,11 +407,12 @@ class GRUBaseline:
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such GRU baseline file")
         try:
-            data = torch.load(path, map_location="cpu", weights_only=False)
+            data = torch.load(path, map_location="cpu", weights_only=True)  # tensors and plain types only: no code
             model = cls(GRUConfig(**data["config"]))
             model.net.load_state_dict(data["state_dict"])
-        except Exception as exc:  # unpickling errors of a foreign file, missing keys, wrong shapes
+        except Exception as exc:  # a foreign or crafted file, missing keys, wrong shapes
             raise ValueError(f"{path}: not a GRU baseline file ({exc})") from None
-        model.mean, model.std, model.steps = data["mean"], data["std"], data["steps"]
+        model.mean, model.std = (np.asarray(data[k], dtype=np.float32) for k in ("mean", "std"))
+        model.steps = data["steps"]
         model.net.eval()
         return model

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+
+from .safe_pickle import UnsafePickleError, npz_object_array
 from .skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, Skeleton
 
 REQUIRED_KEYS = ("v_template", "shapedirs", "J_regressor", "kintree_table")
@@ -123,9 +125,11 @@ def load_body_model(path: str | Path) -> BodyModel:
                     continue
                 try:
                     data[k] = f[k]
-                except ValueError:  # object array: the user's own model file, so unpickling it is allowed
-                    with np.load(path, allow_pickle=True) as g:
-                        data[k] = g[k]
+                except ValueError:  # an object array (a sparse J_regressor): read without running its pickle
+                    try:
+                        data[k] = npz_object_array(path, k)
+                    except UnsafePickleError as exc:
+                        raise BodyModelError(f"{path}: {k!r}: {exc}") from None
     except BodyModelError:
         raise
     except Exception as exc:  # zip errors, truncated files

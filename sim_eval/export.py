@@ -69,6 +69,7 @@ from scipy.spatial.transform import Rotation
 import mjcf
 from avatarposer.atomic import atomic_path, write_text
 from avatarposer.motion import Motion
+from avatarposer.safe_pickle import UnsafePickleError, load_pickle
 from avatarposer.skeleton import NEUTRAL_REST_JOINTS, PARENTS
 from sim_eval.replay import motion_to_qpos, qpos_to_motion
 
@@ -322,8 +323,9 @@ def load_phc(path: str | os.PathLike, clip_name: str | None = None) -> Motion:
     if not path.is_file():
         raise ExportFileError(f"{path}: no such file")
     try:
-        with open(path, "rb") as f:
-            clips = pickle.load(f)
+        clips = load_pickle(path)  # numpy arrays and containers only: a crafted pickle runs nothing
+    except UnsafePickleError as exc:
+        raise ExportFileError(f"{path}: {exc} (a joblib-compressed file: load it and re-save it as a plain pickle)") from None
     except Exception as exc:  # truncated or not a pickle
         raise ExportFileError(f"{path}: cannot read as a pickle ({exc})") from exc
     if not isinstance(clips, dict):

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
 from avatarposer import baselines
@@ -97,3 +98,17 @@ def test_bad_ik_and_missing_tracker(walk):
     head_only = TrackerSignals(signals.rotations[:, :1], signals.positions[:, :1], (15,), signals.fps)
     with pytest.raises(ValueError, match="lack SMPL joint 20"):
         baselines.PureIK().predict_motion(head_only, walk.rest_joints)
+
+
+def test_gru_load_never_runs_code_from_a_crafted_file(tmp_path):
+    import os
+    import pickle
+
+    class Trap:
+        def __reduce__(self):
+            return (os.system, ("touch " + str(tmp_path / "pwned"),))
+
+    torch.save({"config": {}, "trap": Trap()}, tmp_path / "trap.pt", pickle_module=pickle)
+    with pytest.raises(ValueError, match="not a GRU baseline file"):
+        baselines.GRUBaseline.load(tmp_path / "trap.pt")
+    assert not (tmp_path / "pwned").exists()

@@ -94,3 +94,20 @@ def test_body_model_path_layout(tmp_path):
         body_model_path(tmp_path, "male")
     with pytest.raises(BodyModelError, match="unknown gender"):
         body_model_path(tmp_path, "robot")
+
+
+def test_a_crafted_object_array_runs_nothing(tmp_path):
+    import os
+
+    class Trap:
+        def __reduce__(self):
+            return (os.system, ("touch " + str(tmp_path / "pwned"),))
+
+    path = fake_model(tmp_path / "m.npz")
+    with np.load(path) as f:
+        arrays = dict(f)
+    arrays["J_regressor"] = np.array(Trap(), dtype=object)
+    np.savez(path, **arrays)
+    with pytest.raises(BodyModelError, match=r"'J_regressor': refusing to load posix.system"):
+        load_body_model(path)
+    assert not (tmp_path / "pwned").exists()

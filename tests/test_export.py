@@ -143,3 +143,17 @@ def test_cli_exports_by_suffix_and_names_the_clip_after_the_file(tmp_path, capsy
         assert list(f) == ["walk01"]
     assert main(["export", str(motion_path)]) == 2  # neither --out nor --track
     assert "--out" in capsys.readouterr().err
+
+
+def test_load_phc_never_runs_code_from_a_crafted_pickle(tmp_path):
+    import os
+
+    class Trap:
+        def __reduce__(self):
+            return (os.system, ("touch " + str(tmp_path / "pwned"),))
+
+    with open(tmp_path / "trap.pkl", "wb") as f:
+        pickle.dump({"clip": {"pose_aa": Trap()}}, f)
+    with pytest.raises(export.ExportFileError, match="refusing to load"):
+        export.load_phc(tmp_path / "trap.pkl")
+    assert not (tmp_path / "pwned").exists()

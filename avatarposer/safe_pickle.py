@@ -1,0 +1,68 @@
+"""Reading pickled data without running code from it.
+
+A pickle names classes and functions that ``pickle.load`` imports and calls: a
+crafted file runs whatever it names. Users' files that need pickles (SMPL models
+with a sparse ``J_regressor``, PHC motion files) are read through
+:class:`RestrictedUnpickler`, which resolves only the names in an allow list
+(numpy arrays, scipy sparse matrices, plain containers) and refuses the rest with
+:class:`UnsafePickleError`.
+"""
+from __future__ import annotations
+
+import io
+import pickle
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+# (module, name) pairs a plain pickle of numpy arrays and containers may name.
+NUMPY_NAMES = frozenset({
+    ("numpy", "ndarray"), ("numpy", "dtype"),
+    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
+    ("collections", "OrderedDict"),
+})
+# scipy's sparse matrices, as SMPL model files store J_regressor (module paths old and new).
+SPARSE_NAMES = frozenset((module, name) for name in ("csc_matrix", "csr_matrix", "coo_matrix")
+                         for module in ("scipy.sparse", f"scipy.sparse._{name[:3]}", f"scipy.sparse.{name[:3]}"))
+
+
+class UnsafePickleError(pickle.UnpicklingError):
+    """A pickle that names a class or function outside the allow list."""
+
+
+class RestrictedUnpickler(pickle.Unpickler):
+    """``pickle.Unpickler`` that resolves only ``allowed`` (module, name) pairs."""
+
+    def __init__(self, file, allowed=NUMPY_NAMES):
+        super().__init__(file)
+        self.allowed = frozenset(allowed)
+
+    def find_class(self, module, name):
+        if (module, name) in self.allowed:
+            return super().find_class(module, name)
+        raise UnsafePickleError(f"refusing to load {module}.{name}: only numpy arrays, sparse matrices and plain "
+                                "containers are read from pickles")
+
+
+def load_pickle(path: str | Path, allowed=NUMPY_NAMES):
+    """The object pickled in file ``path``, through :class:`RestrictedUnpickler`."""
+    with open(path, "rb") as f:
+        return RestrictedUnpickler(f, allowed).load()
+
+
+def npz_object_array(path: str | Path, key: str, allowed=NUMPY_NAMES | SPARSE_NAMES) -> np.ndarray:
+    """Array ``key`` of an ``.npz`` whose member is an object array (a pickle), read without running code.
+
+    ``np.load(..., allow_pickle=True)`` would unpickle anything; this reads the ``.npy``
+    member's header with numpy and its pickled payload with :class:`RestrictedUnpickler`.
+    """
+    with zipfile.ZipFile(path) as archive, archive.open(f"{key}.npy") as member:
+        data = io.BytesIO(member.read())
+    major, _ = np.lib.format.read_magic(data)
+    read_header = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+    _, _, dtype = read_header(data)
+    if dtype != object:
+        raise ValueError(f"{path}: {key!r} is not an object array")
+    return RestrictedUnpickler(data, allowed).load()
