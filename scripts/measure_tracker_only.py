@@ -71,8 +71,7 @@ with tempfile.TemporaryDirectory() as tmp:
                       "mpjpe_before_neutral": before["mpjpe"],
                       "lower_pe_tracker_csv": tracker_only["lower_pe"],
                       "toe_p10_cm": 100 * np.percentile(toes, 10), "toe_p10_gt_cm": 100 * np.percentile(toes_gt, 10),
-                      "head_height_error_cm": 100 * (result.calibration.head_height - (
-                          gt.forward_kinematics()[0][0, 15, 2]))}
+                      "body_scale": result.calibration.body_scale}
             if args.physics:
                 p, g, r = plausibility_metrics(result.motion), plausibility_metrics(gt_at_log), plausibility_metrics(true)
                 values.update({k: p[k] for k in PHYSICS})
