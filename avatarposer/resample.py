@@ -139,8 +139,8 @@ def _locate(src_t: np.ndarray, out_t: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return i, w
 
 
-def _slerp(r0: Rotation, r1: Rotation, w: np.ndarray) -> Rotation:
-    """Shortest-arc interpolation ``r0 * exp(w * log(r0^-1 r1))``, element-wise over (N,) rotations."""
+def slerp(r0: Rotation, r1: Rotation, w: np.ndarray) -> Rotation:
+    """Shortest-arc interpolation ``r0 * exp(w * log(r0^-1 r1))``, element-wise over (N,) rotations, w (N,) in [0, 1]."""
     return r0 * Rotation.from_rotvec(w[:, None] * (r0.inv() * r1).as_rotvec())
 
 
@@ -160,7 +160,7 @@ def _interpolate_rotations(src_t: np.ndarray, rotations: Rotation, out_t: np.nda
         if np.isfinite(out.as_quat()).all():
             return out
     i, w = _locate(src_t, out_t)
-    return _slerp(rotations[i], rotations[i + 1], w)
+    return slerp(rotations[i], rotations[i + 1], w)
 
 
 def _resample_track(src_t: np.ndarray, positions: np.ndarray, rotations: Rotation, out_t: np.ndarray
@@ -172,7 +172,7 @@ def _resample_track(src_t: np.ndarray, positions: np.ndarray, rotations: Rotatio
     """
     i, w = _locate(src_t, out_t)
     pos = positions[i] + w[:, None] * (positions[i + 1] - positions[i])
-    quat = _slerp(rotations[i], rotations[i + 1], w).as_quat()
+    quat = slerp(rotations[i], rotations[i + 1], w).as_quat()
     big = np.diff(src_t) > GAP_SECONDS  # (T-1,) gap intervals
     outside = (out_t < src_t[0]) | (out_t > src_t[-1])
     gap = outside | (big[i] & (out_t > src_t[i]) & (out_t < src_t[i + 1]))

@@ -35,7 +35,7 @@ from .ik import IK_METHODS, two_bone_ik
 from .model import HEAD_CHAIN, CausalAvatarPoser, Predictor, RotationSmoother, check_body_scale, pose_from_6d
 from .motion import DEFAULT_FPS
 from .onnx_step import OnnxStep
-from .resample import GAP_SECONDS  # a longer pause between frames is a gap: no interpolation across it
+from .resample import GAP_SECONDS, slerp  # a longer pause between frames is a gap: no interpolation across it
 from .rotations import geodesic_angle_np, matrix_to_axis_angle_np, quaternion_to_matrix_np
 from .skeleton import BODY_TO_WORLD, FOOT_JOINTS, HEAD, JOINT_NAMES, LEFT_WRIST, NUM_JOINTS, RIGHT_WRIST, Skeleton
 
@@ -81,14 +81,6 @@ class StreamPose:
     def axis_angle(self) -> np.ndarray:
         """(22,3) local axis-angle [rad]."""
         return matrix_to_axis_angle_np(self.local_rotmats)
-
-
-def _slerp(r0: np.ndarray, r1: np.ndarray, w: float) -> np.ndarray:
-    """(K,3,3) x2 -> (K,3,3) rotations a fraction ``w`` in [0,1] of the way from ``r0`` to ``r1``."""
-    if w >= 1 - 1e-9:
-        return r1
-    delta = Rotation.from_matrix(np.swapaxes(r0, -1, -2) @ r1).as_rotvec() * w
-    return r0 @ Rotation.from_rotvec(delta).as_matrix()
 
 
 class StreamingPoser:
@@ -326,7 +318,8 @@ class StreamingPoser:
             if self._good is not None and self._next_tick < time - 1e-9 and self._good[0] < self._next_tick:
                 t0, r0, p0 = self._good
                 w = (self._next_tick - t0) / (time - t0)
-                frame = (_slerp(r0, rotations, w), p0 + w * (positions - p0))
+                turned = slerp(Rotation.from_matrix(r0), Rotation.from_matrix(rotations), np.full(len(r0), w))
+                frame = (turned.as_matrix(), p0 + w * (positions - p0))
             else:
                 frame = (rotations, positions)
             local = self._network(self._tick, frame)
