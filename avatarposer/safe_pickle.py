@@ -55,7 +55,7 @@ def load_pickle(path: str | Path, allowed=NUMPY_NAMES):
 def npz_object_array(path: str | Path, key: str, allowed=NUMPY_NAMES | SPARSE_NAMES) -> np.ndarray:
     """Array ``key`` of an ``.npz`` whose member is an object array (a pickle), read without running code.
 
-    ``np.load(..., allow_pickle=True)`` would unpickle anything; this reads the ``.npy``
+    numpy's own loader would unpickle anything in it; this reads the ``.npy``
     member's header with numpy and its pickled payload with :class:`RestrictedUnpickler`.
     """
     with zipfile.ZipFile(path) as archive, archive.open(f"{key}.npy") as member:
