@@ -578,11 +578,18 @@ class Predictor:
         if tuple(signals.joints) != expected:
             raise ValueError(f"this {self.num_inputs}-input model needs trackers on joints {expected}, "
                              f"got {tuple(signals.joints)}")
-        uneven = signals.times is not None and len(signals.times) > 2 and np.ptp(np.diff(signals.times)) > 1e-6
-        if abs(signals.fps - DEFAULT_FPS) > 1e-6 or uneven or signals.missing is not None:
+        if signals.times is not None and len(signals.times) > 2 and np.ptp(np.diff(signals.times)) > 1e-6:
+            problem = "uneven timestamps"
+        elif signals.missing is not None:
+            problem = "lost trackers"
+        elif abs(signals.fps - DEFAULT_FPS) > 1e-6:
+            problem = f"{signals.fps:g} fps"
+        else:
+            problem = None
+        if problem:
             raise ValueError(f"the model runs on uniform {DEFAULT_FPS:g} fps frames with every tracker present, got "
-                             f"{'uneven timestamps' if uneven else 'lost trackers' if signals.missing is not None else f'{signals.fps:g} fps'}; "
-                             "resample first (resample.resample_tracker_signals, or pipeline.predict_from_trackers)")
+                             f"{problem}; resample first (resample.resample_tracker_signals, or "
+                             "pipeline.predict_from_trackers)")
         if len(signals.positions) < 2:
             raise ValueError("need at least 2 tracker frames (features use the previous frame)")
         rot = torch.as_tensor(signals.rotations, dtype=torch.float32)
