@@ -291,9 +291,13 @@ class GRUBaseline:
         self.std = np.ones(FEATURE_DIM[3], np.float32)
         self.steps = 0
 
-    def fit(self, train_motions: list[Motion], minutes: float = 10.0, log_every: int = 0) -> "GRUBaseline":
-        """Train for ``minutes`` of wall time on random windows of ``train_motions`` (Adam, L1 losses);
-        ``log_every`` > 0 prints the loss every that many steps."""
+    def fit(self, train_motions: list[Motion], minutes: float = 10.0, log_every: int = 0,
+            steps: int | None = None) -> "GRUBaseline":
+        """Train on random windows of ``train_motions`` (Adam, L1 losses) for ``steps`` optimisation steps
+        when given (the same weights on every machine for a seed), else for ``minutes`` of wall time;
+        ``log_every`` > 0 prints the loss every that many steps. ``self.steps`` counts every step so far."""
+        if steps is not None and steps < 1:
+            raise ValueError(f"GRUBaseline.fit: steps must be at least 1, got {steps}")
         cfg = self.config
         clips = [m for m in train_motions if m.num_frames >= 2]
         if not clips:
@@ -308,8 +312,9 @@ class GRUBaseline:
         rng = np.random.default_rng(cfg.seed)
         opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
         self.net.train()
-        deadline = time.monotonic() + 60.0 * minutes
-        while time.monotonic() < deadline:
+        stop_step = math.inf if steps is None else self.steps + steps
+        deadline = math.inf if steps is not None else time.monotonic() + 60.0 * minutes
+        while self.steps < stop_step and time.monotonic() < deadline:
             picks = rng.choice(len(inputs), size=cfg.batch, p=lengths / lengths.sum())
             xs, ys, rs = [], [], []
             for i in picks:

@@ -203,6 +203,16 @@ def load_body_model(path: str | Path) -> BodyModel:
     return BodyModel(v_template, shapedirs, regressor, parents, weights, faces, str(path))
 
 
+def skeleton_from_smpl_model(path: str | Path, betas=None) -> Skeleton:
+    """SMPL-22 :class:`Skeleton` of a subject from a user's SMPL/SMPL-H model ``.npz``.
+
+    The model needs keys ``v_template`` (V,3), ``shapedirs`` (V,3,B),
+    ``J_regressor`` (J,V) and ``kintree_table`` (2,J); the rest joints [m, SMPL body frame]
+    are ``J_regressor @ (v_template + shapedirs @ betas)``, the first 22 kept.
+    """
+    return load_body_model(path).skeleton(betas)
+
+
 def body_model_path(model_dir: str | Path, gender: str = "neutral") -> Path:
     """``model_dir/<gender>/model.npz`` (AMASS's SMPL-H layout); raises if absent."""
     gender = gender.lower()

@@ -1,4 +1,4 @@
-"""``avatarposer data``: import and export single motions, and build a motion data set.
+"""Import and export single motions, and build a motion data set (``avatarposer data``).
 
 Data set layout written by ``data build``::
 
@@ -30,7 +30,6 @@ converts its file type (``converter_version``) changed.
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import hashlib
@@ -511,71 +510,3 @@ def read_dataset_list(out_dir: str | Path, split: str = "train") -> list[Path]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such split list (build the data set with `avatarposer data build`)")
     return [out_dir / line.strip() for line in path.read_text().splitlines() if line.strip()]
-
-
-# ------------------------------------------------------------------ CLI ---
-
-def configure_parser(parser: argparse.ArgumentParser) -> None:
-    sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
-
-    p = sub.add_parser("import", help="convert one BVH or AMASS file into a motion .npz")
-    p.add_argument("file", type=Path, help=".bvh, AMASS .npz or motion .npz")
-    p.add_argument("--out", type=Path, required=True, help="motion .npz to write")
-    p.add_argument("--fps", type=float, default=DEFAULT_FPS, help="output frame rate (default %(default)s)")
-    p.add_argument("--map", dest="joint_map", help="BVH joint map: built-in name or JSON file (default: detect)")
-    p.add_argument("--up", choices=("y", "z"), help="BVH up axis (default: detect)")
-    p.add_argument("--unit", choices=("m", "cm", "mm", "inch"), help="BVH length unit (default: detect)")
-    p.add_argument("--body-model", type=Path, help="SMPL-H folder DIR/{male,female,neutral}/model.npz (AMASS)")
-    p.add_argument("--keep-height", action="store_true", help="keep the file's height instead of putting it on the floor")
-
-    p = sub.add_parser("export", help="write a motion .npz as a BVH on the SMPL-22 skeleton")
-    p.add_argument("motion", type=Path, help="motion .npz")
-    p.add_argument("--out", type=Path, required=True, help="BVH file to write")
-    p.add_argument("--unit", choices=("m", "cm", "mm", "inch"), default="cm", help="BVH length unit (default %(default)s)")
-
-    p = sub.add_parser("build", help="convert folders, archives or lists of clips into a train/test data set")
-    p.add_argument("sources", nargs="+", type=Path, help="folders, tar archives, .txt lists or files")
-    p.add_argument("--out", type=Path, required=True, help="data set folder")
-    p.add_argument("--fps", type=float, default=DEFAULT_FPS, help="output frame rate (default %(default)s)")
-    p.add_argument("--test-fraction", type=float, default=0.1, help="random test share (default %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random split (default %(default)s)")
-    p.add_argument("--split", choices=SPLITS, default="random",
-                   help="random over clips, or hold out whole contents / performers (default %(default)s)")
-    p.add_argument("--held-out", nargs="+", metavar="GROUP",
-                   help="contents (or performers) to hold out with --split content/performer "
-                        "(default for Bandai Namco: the turning walks and raised hands)")
-    p.add_argument("--keep-height", action="store_true", help="keep the sources' height instead of the floor rule")
-    p.add_argument("--workers", type=int, default=2, help="worker processes (default %(default)s)")
-    p.add_argument("--test-sources", nargs="+", type=Path, default=[],
-                   help="sources forming the test split instead of a random one (e.g. a held-out AMASS subset)")
-    p.add_argument("--map", dest="joint_map", help="BVH joint map: built-in name or JSON file (default: detect)")
-    p.add_argument("--body-model", type=Path, help="SMPL-H folder for AMASS subjects' own skeletons")
-    p.add_argument("--amass-root", type=Path, help="AMASS root for paths in .txt lists")
-
-
-def run_command(args: argparse.Namespace) -> int:
-    if args.action == "import":
-        motion = load_motion_file(args.file, args.fps, args.joint_map, args.body_model, args.up, args.unit,
-                                  args.keep_height)
-        motion.save(args.out)
-        print(f"wrote {args.out}: {motion.num_frames} frames at {motion.fps:g} fps ({motion.duration:.2f} s)")
-    elif args.action == "export":
-        from .retarget import export_bvh
-
-        motion = Motion.load(args.motion)
-        export_bvh(motion, args.out, unit=args.unit)
-        print(f"wrote {args.out}: {motion.num_frames} frames at {motion.fps:g} fps")
-    else:
-        report = build_dataset(args.sources, args.out, args.fps, args.test_fraction, args.seed, args.workers,
-                               args.joint_map, args.body_model, args.amass_root, args.test_sources,
-                               split=args.split, held_out=args.held_out, keep_height=args.keep_height)
-        m = report.manifest
-        c = m["counts"]
-        held = m["split"].get("held_out")
-        seen = f", {c['test_seen']} test_seen; holding out {', '.join(held)}" if held else ""
-        print(f"{args.out}: {c['clips']} clips ({c['train']} train, {c['test']} test{seen}), {m['total_frames']} frames, "
-              f"{m['duration_h']:.2f} h at {m['fps']:g} fps; {report.converted} read, {report.cached} cached, "
-              f"{c['skipped']} skipped, in {report.seconds:.1f} s")
-        for name, reason in list(m["skipped"].items())[:10]:
-            print(f"  skipped {name}: {reason}")
-    return 0

@@ -11,7 +11,10 @@ sequences, each sequence weighted equally (:func:`avatarposer.metrics.aggregate`
 
 A predictor is anything with ``predict_motion(signals, rest_joints, ik) -> Motion``
 returning one pose per signal frame: :class:`avatarposer.model.Predictor` or a
-baseline of :mod:`avatarposer.baselines`.
+baseline of :mod:`avatarposer.baselines`. Physical plausibility and the clean-up
+come from the caller as functions (``plausibility``, :class:`CleanedPredictor`), so
+this module never imports ``sim_eval``; ``avatarposer eval --physics --clean``
+(``avatarposer/cli/eval.py``) passes ``sim_eval``'s.
 
 Examples::
 
@@ -23,27 +26,22 @@ Examples::
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
-import math
 import time
 from pathlib import Path
-from typing import Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
-from .atomic import write_text
 from .dataset import clip_content
 from .ik import IK_METHODS
 from .features import TrackerSignals
 from .metrics import JERK_UNIT, aggregate, jitter, markdown_table, sequence_metrics
-from .model import DEVICES
 from .motion import DEFAULT_FPS, Motion
 
 BASELINES = ("pure-ik", "knn", "gru")
 _SPLIT_LISTS = ("train", "test", "test_seen")  # the lists ``avatarposer data build`` writes
-# Plausibility columns shown in the table (all of sim_eval's scalars go to the JSON).
+# Plausibility columns shown in the table (all of the plausibility function's scalars go to the JSON).
 PHYSICS_COLUMNS: tuple[str, ...] = ("foot_skate_speed_cm_s", "foot_skate_ratio", "penetration_mean_cm",
                                     "floating_mean_cm", "self_contact_ratio", "residual_force_bw")
 GROUND_TRUTH = "Ground truth"
@@ -53,6 +51,10 @@ FIRST_SCORED_FRAME = 1  # frame 0 has no tracker velocities; models repeat frame
 class MotionPredictor(Protocol):
     def predict_motion(self, signals: TrackerSignals, rest_joints: np.ndarray, ik: str = "fast") -> Motion:
         """T tracker frames -> T-frame full-body Motion, causally."""
+
+
+# A scored motion -> extra metrics (e.g. sim_eval.metrics.plausibility_metrics: keys PHYSICS_COLUMNS and more).
+Plausibility = Callable[[Motion], dict[str, float]]
 
 
 @dataclasses.dataclass
@@ -107,8 +109,8 @@ def load_motions(files: list[Path], fps: float = DEFAULT_FPS) -> list[tuple[str,
     return [(f.stem, Motion.load(f).resample(fps)) for f in files]
 
 
-def _subset(items: list, count: int | None) -> list:
-    """At most ``count`` items, evenly spaced (all of them for None)."""
+def evenly_spaced(items: list, count: int | None) -> list:
+    """At most ``count`` items, evenly spaced, first and last included (all of them for None)."""
     if count is None or count >= len(items):
         return items
     return [items[i] for i in np.linspace(0, len(items) - 1, count).round().astype(int)]
@@ -117,7 +119,7 @@ def _subset(items: list, count: int | None) -> list:
 # ---------------------------------------------------------- evaluation ---
 
 def evaluate(predictor: MotionPredictor, motions: list[tuple[str, Motion]], num_inputs: int = 3, ik: str = "fast",
-             physics: bool = False) -> list[SequenceResult]:
+             plausibility: Plausibility | None = None) -> list[SequenceResult]:
     """Predict every motion from its own trackers and score it.
 
     Args:
@@ -125,12 +127,12 @@ def evaluate(predictor: MotionPredictor, motions: list[tuple[str, Motion]], num_
         motions: (name, ground-truth motion) pairs.
         num_inputs: 3 trackers (head, wrists) or 4 (+pelvis).
         ik: arm refinement passed to the predictor.
-        physics: add :func:`sim_eval.metrics.plausibility_metrics` of each prediction.
+        plausibility: when given, its metrics of each scored prediction are added
+            (``avatarposer eval --physics``: :func:`sim_eval.metrics.plausibility_metrics`).
 
     Returns:
         One result per motion; metrics include ``ms_per_frame`` (prediction wall time).
     """
-    plausibility = _plausibility_function() if physics else None
     results = []
     for name, gt in motions:
         signals = TrackerSignals.from_motion(gt, num_inputs)
@@ -148,10 +150,9 @@ def evaluate(predictor: MotionPredictor, motions: list[tuple[str, Motion]], num_
     return results
 
 
-def ground_truth_row(motions: list[tuple[str, Motion]], physics: bool = False) -> dict[str, float]:
-    """Table row of the ground truth itself: its jitter and, with ``physics``, its plausibility."""
+def ground_truth_row(motions: list[tuple[str, Motion]], plausibility: Plausibility | None = None) -> dict[str, float]:
+    """Table row of the ground truth itself: its jitter and, with ``plausibility``, its metrics."""
     rows = []
-    plausibility = _plausibility_function() if physics else None
     for _, gt in motions:
         scored = gt.slice(FIRST_SCORED_FRAME, gt.num_frames)
         row = {"jitter": jitter(scored.forward_kinematics()[0], gt.fps) / JERK_UNIT}
@@ -162,12 +163,12 @@ def ground_truth_row(motions: list[tuple[str, Motion]], physics: bool = False) -
 
 
 def compare(predictors: dict[str, MotionPredictor], motions: list[tuple[str, Motion]], num_inputs: int = 3,
-            ik: str = "fast", physics: bool = False) -> dict[str, list[SequenceResult]]:
+            ik: str = "fast", plausibility: Plausibility | None = None) -> dict[str, list[SequenceResult]]:
     """:func:`evaluate` for several predictors on the same motions; name -> results.
 
     Use :func:`avatarposer.metrics.aggregate` on each and :func:`avatarposer.metrics.markdown_table` for a side-by-side table.
     """
-    return {name: evaluate(p, motions, num_inputs, ik, physics) for name, p in predictors.items()}
+    return {name: evaluate(p, motions, num_inputs, ik, plausibility) for name, p in predictors.items()}
 
 
 def ik_comparison(predictor: MotionPredictor, motions: list[tuple[str, Motion]], num_inputs: int = 3,
@@ -182,38 +183,29 @@ def ik_comparison(predictor: MotionPredictor, motions: list[tuple[str, Motion]],
             for m in methods}
 
 
-def _plausibility_function():
-    try:
-        from sim_eval.metrics import plausibility_metrics
-    except ImportError as exc:
-        raise ValueError(f"--physics needs the sim_eval package and MuJoCo ({exc})") from exc
-    return plausibility_metrics
-
-
 class CleanedPredictor:
-    """A predictor whose motions go through :func:`sim_eval.clean.clean_motion` (``--clean``).
+    """A predictor whose motions go through ``clean(motion, signals) -> Motion``
+    (``avatarposer eval --clean``: :func:`sim_eval.clean.clean_motion`).
 
     The tracker signals the predictor got are the clean-up's constraints; ``ms_per_frame`` then
     includes the clean-up.
     """
 
-    def __init__(self, predictor: MotionPredictor):
-        try:
-            from sim_eval.clean import clean_motion
-        except ImportError as exc:
-            raise ValueError(f"--clean needs the sim_eval package, MuJoCo and mink ({exc})") from exc
+    def __init__(self, predictor: MotionPredictor, clean: Callable[[Motion, TrackerSignals], Motion]):
         self.predictor = predictor
-        self._clean = clean_motion
+        self._clean = clean
 
     def predict_motion(self, signals: TrackerSignals, rest_joints: np.ndarray, ik: str = "fast") -> Motion:
         return self._clean(self.predictor.predict_motion(signals, rest_joints, ik=ik), signals)
 
 
 def fit_baselines(names: list[str], train: list[Motion], gru_minutes: float = 10.0, load_gru: Path | None = None,
-                  save_gru: Path | None = None) -> dict[str, MotionPredictor]:
+                  save_gru: Path | None = None, gru_steps: int | None = None) -> dict[str, MotionPredictor]:
     """Baselines of :mod:`avatarposer.baselines` fitted on ``train``; keys are table names.
 
-    The GRU trains for ``gru_minutes`` unless ``load_gru`` names a file saved before; ``save_gru`` keeps it.
+    The GRU trains for ``gru_steps`` optimisation steps when given, else for ``gru_minutes`` of wall
+    time (:meth:`~avatarposer.baselines.GRUBaseline.fit`), unless ``load_gru`` names a file saved
+    before; ``save_gru`` keeps it.
     """
     from . import baselines
 
@@ -224,7 +216,8 @@ def fit_baselines(names: list[str], train: list[Motion], gru_minutes: float = 10
         elif name == "knn":
             out["Nearest neighbour"] = baselines.NearestNeighbour().fit(train)
         elif name == "gru":
-            gru = baselines.GRUBaseline.load(load_gru) if load_gru else baselines.GRUBaseline().fit(train, minutes=gru_minutes)
+            gru = (baselines.GRUBaseline.load(load_gru) if load_gru
+                   else baselines.GRUBaseline().fit(train, minutes=gru_minutes, steps=gru_steps))
             if save_gru is not None:
                 gru.save(save_gru)
             out["GRU"] = gru
@@ -234,18 +227,6 @@ def fit_baselines(names: list[str], train: list[Motion], gru_minutes: float = 10
 
 
 # --------------------------------------------------------------- output ---
-
-def _json_safe(value):
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
-
 
 def report(results: dict[str, list[SequenceResult]], gt_row: dict[str, float] | None = None,
            physics: bool = False) -> tuple[dict[str, dict[str, float]], str]:
@@ -281,105 +262,3 @@ def content_report(results: dict[str, list[SequenceResult]], physics: bool = Fal
                    + markdown_table(by_content, extra).replace("| Method |", "| Content |", 1)
                    for name, by_content in rows.items())
     return rows, text
-
-
-def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.description = __doc__.split("\n\n")[0]
-    parser.add_argument("--checkpoint", nargs="+", default=[], metavar="CKPT",
-                        help="model checkpoint(s), or 'default' for the shipped model; one row each, named by the file "
-                             "(by the run folder for train.py's RUN/ckpt.pt)")
-    parser.add_argument("--baselines", nargs="+", default=[], choices=BASELINES, help="also evaluate these baselines")
-    parser.add_argument("--train-data", nargs="+", default=[], metavar="DIR|FILE",
-                        help="training motions for --baselines (a dataset folder's train.txt, a folder or files)")
-    parser.add_argument("--gru-minutes", type=float, default=10.0, help="GRU baseline training time [min]")
-    parser.add_argument("--load-gru", type=Path, default=None, help="use this saved GRU baseline instead of training one")
-    parser.add_argument("--save-gru", type=Path, default=None, help="save the GRU baseline here (.pt)")
-    parser.add_argument("--data", nargs="+", required=True, metavar="DIR|FILE",
-                        help="test motions: a dataset folder (its test.txt, see --split), a folder of motion .npz, "
-                             "or files")
-    parser.add_argument("--split", default="test", metavar="NAME",
-                        help="which list of a dataset folder to evaluate: test (default), test_seen (unseen takes of "
-                             "the training contents, from --split content/performer builds) or train")
-    parser.add_argument("--inputs", type=int, choices=(3, 4), default=None,
-                        help="trackers: 3 (head, wrists) or 4 (+pelvis); default: what the checkpoint was trained with")
-    parser.add_argument("--ik", choices=IK_METHODS, default="fast", help="arm IK refinement (default fast)")
-    parser.add_argument("--device", choices=DEVICES, default="auto",
-                        help="where the networks run: auto (default: CUDA, else MPS, else the CPU), cpu, cuda, mps")
-    parser.add_argument("--compare-ik", action="store_true",
-                        help="also tabulate hand error, MPJPE and time per frame for ik none/fast/adam")
-    parser.add_argument("--max-sequences", type=int, default=None, help="evaluate at most this many (evenly spaced)")
-    parser.add_argument("--json", type=Path, default=None, help="write all results here (JSON)")
-    parser.add_argument("--table", type=Path, default=None, help="write the Markdown table here")
-    parser.add_argument("--save-predictions", type=Path, default=None, metavar="DIR",
-                        help="save each predicted Motion as DIR/<name>.npz (DIR/<method>/<name>.npz for several methods)")
-    parser.add_argument("--physics", action="store_true", help="add MuJoCo plausibility metrics (sim_eval)")
-    parser.add_argument("--clean", action="store_true",
-                        help="also evaluate each checkpoint's predictions cleaned up (sim_eval.clean: stance feet "
-                             "pinned by whole-body IK under the trackers), a row '<name> +clean' each")
-
-
-def _predictors(args: argparse.Namespace) -> tuple[dict[str, MotionPredictor], int]:
-    predictors: dict[str, MotionPredictor] = {}
-    inputs = set()
-    for ckpt in args.checkpoint:
-        from .model import load_checkpoint
-
-        predictor = load_checkpoint(ckpt, device=args.device)
-        path = Path(ckpt)
-        name = predictor.name if ckpt == "default" else path.parent.name if path.stem == "ckpt" else path.stem
-        name = name if name not in predictors else ckpt
-        predictors[name] = predictor
-        if args.clean:
-            predictors[f"{name} +clean"] = CleanedPredictor(predictor)
-        inputs.add(predictor.num_inputs)
-    if len(inputs) > 1:
-        raise ValueError(f"the checkpoints take different tracker counts {sorted(inputs)}; evaluate them separately")
-    num_inputs = inputs.pop() if inputs else (args.inputs or 3)
-    if args.inputs is not None and args.inputs != num_inputs:
-        raise ValueError(f"--inputs {args.inputs} does not match the checkpoint, which takes {num_inputs} trackers")
-    if args.baselines:
-        to_fit = set(args.baselines) - ({"gru"} if args.load_gru else set())
-        if to_fit and not args.train_data:
-            raise ValueError("--baselines needs --train-data (the motions to fit them on)")
-        train = [m for _, m in load_motions(motion_files(args.train_data, split="train"))] if to_fit else []
-        predictors.update(fit_baselines(args.baselines, train, args.gru_minutes, args.load_gru, args.save_gru))
-    if not predictors:
-        raise ValueError("nothing to evaluate: give --checkpoint and/or --baselines")
-    return predictors, num_inputs
-
-
-def run_command(args: argparse.Namespace) -> int:
-    motions = _subset(load_motions(motion_files(args.data, args.split)), args.max_sequences)
-    predictors, num_inputs = _predictors(args)
-    results = compare(predictors, motions, num_inputs, args.ik, args.physics)
-    rows, table = report(results, ground_truth_row(motions, args.physics), args.physics)
-    by_content, content_text = content_report(results, args.physics)
-    out = {"config": {"data": list(map(str, args.data)), "split": args.split, "checkpoints": args.checkpoint,
-                      "baselines": args.baselines, "inputs": num_inputs, "ik": args.ik, "fps": DEFAULT_FPS,
-                      "sequences": len(motions)},
-           "summary": rows,
-           "per_content": by_content,
-           "sequences": {name: [dict(name=r.name, **r.metrics) for r in res] for name, res in results.items()}}
-    text = table + content_text
-    if args.compare_ik:
-        ik_rows = {f"{name} {k}": v for name, p in predictors.items()
-                   for k, v in ik_comparison(p, motions, num_inputs, done={args.ik: results[name]}).items()}
-        out["ik_comparison"] = ik_rows
-        ik_table = markdown_table(ik_rows, ("ms_per_frame",))
-        text += "\nArm IK refinement:\n\n" + ik_table
-    out["table"] = text
-    if args.save_predictions is not None:
-        for name, res in results.items():
-            folder = args.save_predictions if len(results) == 1 else args.save_predictions / _file_safe(name)
-            for r in res:
-                dataclasses.replace(r.prediction, source=f"{name} prediction of {r.name} (ik={args.ik})").save(folder / f"{r.name}.npz")
-    if args.json is not None:
-        write_text(args.json, json.dumps(_json_safe(out), indent=2) + "\n")
-    if args.table is not None:
-        write_text(args.table, text)
-    print(text, end="")
-    return 0
-
-
-def _file_safe(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)

@@ -23,7 +23,6 @@ meets the tracked head, and optionally refines the arms by IK (``ik.py``).
 """
 from __future__ import annotations
 
-import argparse
 import importlib.resources
 from pathlib import Path
 
@@ -674,18 +673,3 @@ def root_translation(local_rotmats: torch.Tensor, head_positions: torch.Tensor, 
     """
     pos, _ = forward_kinematics(local_rotmats, torch.zeros_like(head_positions), rest_joints)
     return head_positions - pos[:, HEAD]
-
-
-# ------------------------------------------------------ convert-official ---
-
-def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("official", type=Path, help="official AvatarPoser weights (.pth, e.g. avatarposer.pth)")
-    parser.add_argument("out", type=Path, help="checkpoint to write (.pt), loadable with --checkpoint")
-
-
-def run_command(args: argparse.Namespace) -> int:
-    model = load_official_state_dict(args.official)
-    save_weights(model, args.out, source=f"converted from official AvatarPoser weights {args.official.name}")
-    n = sum(p.numel() for p in model.parameters())
-    print(f"wrote {args.out}: AvatarPoser, {model.num_inputs} inputs, {n:,} parameters")
-    return 0

@@ -13,7 +13,6 @@ Conventions, written once for the whole project:
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 
@@ -153,15 +152,3 @@ class Skeleton:
     def neutral(cls) -> "Skeleton":
         """The neutral mean-shape SMPL skeleton."""
         return cls(NEUTRAL_REST_JOINTS.copy(), "neutral")
-
-    @classmethod
-    def from_smpl_model(cls, path: str | Path, betas=None) -> "Skeleton":
-        """Skeleton of a subject from a user's SMPL/SMPL-H model ``.npz``.
-
-        The model needs keys ``v_template`` (V,3), ``shapedirs`` (V,3,B),
-        ``J_regressor`` (J,V) and ``kintree_table`` (2,J); the rest joints are
-        ``J_regressor @ (v_template + shapedirs @ betas)``, first 22 kept.
-        """
-        from .body_model import load_body_model
-
-        return load_body_model(path).skeleton(betas)

@@ -32,7 +32,6 @@ One page, top to bottom: a config, the data in memory, the loss, the loop.
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import csv
 import dataclasses
@@ -69,6 +68,8 @@ ABLATIONS: dict[str, dict] = {"no-stabilizer": {"stabilizer": False}, "no-fk-los
                               "regress-pelvis": {"regress_pelvis": True}}
 LOG_COLUMNS = ("step", "loss", "rotation", "orientation", "position", "val_loss", "val_mpjpe_cm", "lr", "elapsed_s")
 NORMALIZATION_BATCHES = (64, 32)  # training windows for the default model's feature mean and std: 64 draws of 32
+CHECKPOINT_FILE = "ckpt.pt"  # in the run folder
+RESUMABLE = ("threads", "device", "checkpoint_minutes", "log_every")  # config keys a resumed run may change
 
 
 @dataclasses.dataclass
@@ -137,6 +138,23 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown training config keys {unknown}; valid keys: {', '.join(sorted(known))}")
         return cls(**values)
+
+
+def resume_config(out: str | Path, minutes: float = 0.0, iters: int = 0, **runtime) -> TrainConfig:
+    """The config saved in the run folder ``out``'s checkpoint with a new budget (``minutes``, ``iters``:
+    the run stops when its total reaches them) and new ``runtime`` settings (keys of ``RESUMABLE``).
+
+    Raises FileNotFoundError when ``out`` has no checkpoint, ValueError for a key not in ``RESUMABLE``.
+    """
+    ckpt_path = Path(out) / CHECKPOINT_FILE
+    if not ckpt_path.is_file():
+        raise FileNotFoundError(f"{ckpt_path}: nothing to resume")
+    fixed = sorted(set(runtime) - set(RESUMABLE))
+    if fixed:
+        raise ValueError(f"{fixed}: a resumed run keeps these settings of its checkpoint; it may change "
+                         f"{', '.join(RESUMABLE)}")
+    saved = torch.load(ckpt_path, map_location="cpu", weights_only=True)["config"]
+    return TrainConfig.from_dict({**saved, "minutes": minutes, "iters": iters, **runtime})
 
 
 # ------------------------------------------------------------------ data ---
@@ -393,7 +411,7 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
     rank, world, device = _join_processes(config.device)
     master = rank == 0  # writes the checkpoint and the logs
     out = Path(config.out)
-    ckpt_path, log_path = out / "ckpt.pt", out / "log.csv"
+    ckpt_path, log_path = out / CHECKPOINT_FILE, out / "log.csv"
     torch.manual_seed(config.seed)  # the same initial weights on every rank
     ablated = {k: v for k, v in (("stabilizer", config.stabilizer), ("regress_pelvis", config.regress_pelvis))
                if v != TrainConfig.__dataclass_fields__[k].default}
@@ -516,65 +534,3 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
     if world > 1:
         dist.destroy_process_group()
     return ckpt_path
-
-
-# ------------------------------------------------------------------- CLI ---
-
-def configure_parser(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, help="dataset folder with train.txt (and test.txt) of 60 fps motions")
-    parser.add_argument("--out", required=True, help="run folder: ckpt.pt, log.csv and TensorBoard events")
-    parser.add_argument("--model", choices=MODEL_NAMES, default="default",
-                        help="'avatarposer': the faithful ECCV 2022 network; 'default': the causal network (default)")
-    parser.add_argument("--inputs", type=int, choices=(3, 4), default=3, help="trackers: 3 (head, hands) or 4 (+pelvis)")
-    budget = parser.add_mutually_exclusive_group(required=True)
-    budget.add_argument("--minutes", type=float, help="wall-clock training budget")
-    budget.add_argument("--iters", type=int, help="number of optimisation steps")
-    parser.add_argument("--device", choices=DEVICES, default=None,
-                        help="'auto' (default): CUDA, else MPS, else the CPU; under torchrun each process takes "
-                             "cuda:LOCAL_RANK (nccl) or the CPU (gloo)")
-    parser.add_argument("--batch-size", type=int, default=None, metavar="N",
-                        help="windows per step and process (default: the model's preset, 32 for default, 256 for "
-                             "avatarposer); with torchrun a step trains on N x the number of processes")
-    parser.add_argument("--checkpoint-every", type=float, default=None, metavar="MINUTES",
-                        help="minutes between checkpoints (default 5); one is always written at the end")
-    parser.add_argument("--log-every", type=int, default=None, metavar="STEPS",
-                        help="steps between log rows (default 10); the processes synchronise at each")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads per process (default 1)")
-    parser.add_argument("--seed", type=int, default=0)
-    aug = parser.add_mutually_exclusive_group()
-    aug.add_argument("--augment", dest="augment", action="store_true", default=None,
-                     help="training-time augmentation: mirroring, heading, body size and proportions, speed, "
-                          "tracker noise and dropout (default for --model default)")
-    aug.add_argument("--no-augment", dest="augment", action="store_false", help="train on the clips as they are")
-    parser.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt with its saved config "
-                        "(--device, --threads, --checkpoint-every and --log-every may change)")
-    parser.add_argument("--ablation", choices=ABLATIONS, help="train an ablated model: no-stabilizer (default model: "
-                        "global orientation from the tracked head through the chain), no-fk-loss, regress-pelvis (the pelvis "
-                        "position regressed instead of placed from the head through the chain)")
-
-
-def run_command(args: argparse.Namespace) -> int:
-    ckpt_path = Path(args.out) / "ckpt.pt"
-    runtime = {"threads": args.threads, **({"device": args.device} if args.device else {}),
-               **({"checkpoint_minutes": args.checkpoint_every} if args.checkpoint_every is not None else {}),
-               **({"log_every": args.log_every} if args.log_every is not None else {})}
-    if args.resume:
-        if not ckpt_path.is_file():
-            raise FileNotFoundError(f"{ckpt_path}: nothing to resume")
-        if args.batch_size is not None:
-            raise ValueError("--batch-size: a resumed run keeps the batch size saved in its checkpoint")
-        saved = torch.load(ckpt_path, map_location="cpu", weights_only=True)["config"]
-        budget = {"minutes": args.minutes or 0.0, "iters": args.iters or 0}
-        config = TrainConfig.from_dict({**saved, **budget, **runtime})
-    else:
-        if ckpt_path.exists():
-            raise ValueError(f"{ckpt_path} exists: pass --resume to continue that run, or choose another --out")
-        config = TrainConfig.for_model(args.model, data=str(args.data), out=str(args.out), inputs=args.inputs,
-                                       minutes=args.minutes or 0.0, iters=args.iters or 0, seed=args.seed,
-                                       **runtime, **ABLATIONS.get(args.ablation, {}),
-                                       **({} if args.batch_size is None else {"batch_size": args.batch_size}),
-                                       **({} if args.augment is None else {"augment": args.augment}))
-    path = train(config, resume=args.resume)
-    if int(os.environ.get("RANK", "0")) == 0:
-        print(f"wrote {path}")
-    return 0

@@ -99,7 +99,7 @@ from avatarposer.atomic import atomic_path  # noqa: E402
 from avatarposer.heading import heading_angle_np  # noqa: E402
 from avatarposer.motion import Motion  # noqa: E402
 from avatarposer.skeleton import TRACKED_JOINTS  # noqa: E402
-from sim_eval.replay import load_motion, motion_to_qpos  # noqa: E402
+from sim_eval.replay import motion_to_qpos  # noqa: E402
 
 LAYOUTS = ("ghost", "side")
 ERROR_RANGE_M = 0.15  # joint error [m] shown fully red
@@ -373,30 +373,3 @@ def render_motion(motion: Motion, out: str | os.PathLike, reference: Motion | No
             with atomic_path(sheet_path) as tmp:
                 iio.imwrite(tmp, contact_sheet(tiles))
         return RenderResult(out, renderer.num_frames, width, height, float(fps), render_seconds, sheet_path)
-
-
-def configure_parser(parser) -> None:
-    """Arguments of ``avatarposer render``."""
-    parser.add_argument("motion", type=Path, help="motion .npz to render (e.g. a prediction)")
-    parser.add_argument("--reference", type=Path, help="ground-truth motion .npz: ghost or side by side, error colours")
-    parser.add_argument("--layout", choices=LAYOUTS, default="ghost",
-                        help="ghost: translucent reference over the motion; side: reference beside it")
-    parser.add_argument("--out", type=Path, required=True, help="output .mp4")
-    parser.add_argument("--width", type=int, default=640, help="frame width [pixels] (default 640)")
-    parser.add_argument("--height", type=int, default=480, help="frame height [pixels] (default 480)")
-    parser.add_argument("--fps", type=float, default=30.0, help="video frame rate (default 30)")
-    parser.add_argument("--contact-sheet", type=Path, help="also write a PNG grid of frames here")
-    parser.add_argument("--sheet-frames", type=int, default=12, help="frames in the contact sheet (default 12)")
-
-
-def run_command(args) -> int:
-    """Render ``args.motion`` to ``args.out``; prints what was written."""
-    motion = load_motion(args.motion)
-    reference = load_motion(args.reference) if args.reference else None
-    result = render_motion(motion, args.out, reference, layout=args.layout, width=args.width, height=args.height,
-                           fps=args.fps, contact_sheet_path=args.contact_sheet, sheet_frames=args.sheet_frames)
-    print(f"wrote {result.video} ({result.num_frames} frames, {result.width}x{result.height}, {result.fps:g} fps, "
-          f"rendered at {result.render_fps:.1f} frames/s)")
-    if result.contact_sheet:
-        print(f"wrote {result.contact_sheet}")
-    return 0

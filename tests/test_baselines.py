@@ -4,6 +4,7 @@ import torch
 
 from avatarposer import baselines
 from avatarposer.features import TrackerSignals
+from avatarposer.rotations import matrix_to_rot6d_np
 from avatarposer.skeleton import Skeleton
 from avatarposer.synthetic import synthetic_motion
 
@@ -65,10 +66,27 @@ def test_nearest_neighbour_averages_k_and_caps_frames(walk, reach):
         baselines.NearestNeighbour().predict_motion(signals, walk.rest_joints)
 
 
+def _rot6d_error(model, motions) -> float:
+    """Mean |6D rotation difference| of ``model``'s prediction from each motion's own trackers."""
+    errors = []
+    for m in motions:
+        pred = model.predict_motion(TrackerSignals.from_motion(m), m.rest_joints, ik="none")
+        errors.append(np.abs(matrix_to_rot6d_np(pred.local_rotmats()) - matrix_to_rot6d_np(m.local_rotmats())).mean())
+    return float(np.mean(errors))
+
+
 def test_gru_fit_predict_save_load(walk, reach, tmp_path):
-    gru = baselines.GRUBaseline(baselines.GRUConfig(hidden=16, layers=1, window=20, batch=4))
-    gru.fit([walk, reach], minutes=0.02)
-    assert gru.steps > 0
+    config = baselines.GRUConfig(hidden=16, layers=1, window=20, batch=4, lr=1e-2)
+    gru = baselines.GRUBaseline(config)
+    untrained = _rot6d_error(gru, [walk, reach])
+    gru.fit([walk, reach], steps=20)
+    assert gru.steps == 20
+    assert _rot6d_error(gru, [walk, reach]) < 0.8 * untrained  # it learnt the training clips
+    again = baselines.GRUBaseline(config).fit([walk, reach], steps=20)  # a step budget is reproducible
+    for (name, a), b in zip(gru.net.state_dict().items(), again.net.state_dict().values()):
+        assert torch.equal(a, b), name
+    with pytest.raises(ValueError, match="steps must be at least 1, got 0"):
+        baselines.GRUBaseline(config).fit([walk], steps=0)
     signals = TrackerSignals.from_motion(reach)
     pred = gru.predict_motion(signals, reach.rest_joints, ik="none")
     assert pred.poses.shape == reach.poses.shape

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import scipy.sparse
 
-from avatarposer.body_model import BodyModelError, body_model_path, load_body_model
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS, PARENTS, Skeleton
+from avatarposer.body_model import BodyModelError, body_model_path, load_body_model, skeleton_from_smpl_model
+from avatarposer.skeleton import NEUTRAL_REST_JOINTS, PARENTS
 
 SMPL_PARENTS_24 = (*PARENTS, 20, 21)  # SMPL's 24 joints: the hands hang from the wrists
 
@@ -39,7 +39,7 @@ def test_skeleton_is_the_regressed_shaped_rest_joints(tmp_path):
 
 
 def test_skeleton_from_smpl_model_uses_the_body_model(tmp_path):
-    skel = Skeleton.from_smpl_model(fake_model(tmp_path / "m.npz"), betas=[2.0])
+    skel = skeleton_from_smpl_model(fake_model(tmp_path / "m.npz"), betas=[2.0])
     np.testing.assert_allclose(skel.rest_joints, 1.2 * NEUTRAL_REST_JOINTS, atol=1e-12)
 
 

@@ -1,3 +1,6 @@
+import argparse
+import importlib
+import subprocess
 import sys
 import types
 
@@ -48,3 +51,23 @@ def test_bugs_keep_their_traceback(failing_command, action, error):
     failing_command.action = action
     with pytest.raises(error):
         cli.main(["fail"])
+
+
+def test_every_command_lives_in_the_cli_layer_and_builds_its_parser():
+    for name, (module_name, _) in cli.COMMANDS.items():
+        assert module_name == f"avatarposer.cli.{name.replace('-', '_')}", (name, module_name)  # one module each
+        module = importlib.import_module(module_name)
+        parser = argparse.ArgumentParser(prog=f"avatarposer {name}")
+        module.configure_parser(parser)
+        assert parser.format_help().startswith(f"usage: avatarposer {name}"), name
+        assert callable(module.run_command), name
+
+
+def test_only_the_chosen_command_is_imported():
+    """``avatarposer data ...`` loads neither MuJoCo nor sim_eval nor mjcf."""
+    code = ("import sys; from avatarposer.cli import main\n"
+            "try:\n    main(['data', 'build', '--help'])\nexcept SystemExit as exc:\n    assert exc.code == 0\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('mujoco', 'sim_eval', 'mjcf')))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines()[-1] == "[]"

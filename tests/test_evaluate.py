@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from avatarposer import evaluate
-from avatarposer.baselines import PureIK
+from avatarposer.baselines import GRUBaseline, PureIK
 from avatarposer.cli import main
 from avatarposer.metrics import aggregate
 from avatarposer.motion import Motion
@@ -126,9 +126,11 @@ def test_cli_errors_are_one_line(dataset, capsys):
 
 
 def test_physics_columns(dataset):
+    from sim_eval.metrics import plausibility_metrics
+
     motions = evaluate.load_motions(evaluate.motion_files([dataset]))[:1]
-    results = {"Pure IK": evaluate.evaluate(PureIK(), motions, ik="none", physics=True)}
-    rows, table = evaluate.report(results, evaluate.ground_truth_row(motions, physics=True), physics=True)
+    results = {"Pure IK": evaluate.evaluate(PureIK(), motions, ik="none", plausibility=plausibility_metrics)}
+    rows, table = evaluate.report(results, evaluate.ground_truth_row(motions, plausibility_metrics), physics=True)
     for key in evaluate.PHYSICS_COLUMNS:
         assert key in rows["Pure IK"] and key in rows["Ground truth"]
         assert key in table.splitlines()[0]
@@ -151,12 +153,15 @@ def test_frame_zero_is_not_scored(dataset):
 
 def test_cli_gru_save_and_load(dataset, tmp_path):
     gru = tmp_path / "gru.pt"
-    assert main(["eval", "--baselines", "gru", "--gru-minutes", "0.01", "--save-gru", str(gru), "--train-data",
+    assert main(["eval", "--baselines", "gru", "--gru-steps", "3", "--save-gru", str(gru), "--train-data",
                  str(dataset), "--data", str(dataset), "--ik", "none", "--json", str(tmp_path / "a.json")]) == 0
+    assert GRUBaseline.load(gru).steps == 3  # the step budget, not the clock, ended training
     assert main(["eval", "--baselines", "gru", "--load-gru", str(gru), "--data", str(dataset), "--ik", "none",
                  "--json", str(tmp_path / "b.json")]) == 0  # no training data needed
     a, b = (json.loads((tmp_path / f"{n}.json").read_text())["summary"]["GRU"] for n in "ab")
     assert a["mpjpe"] == pytest.approx(b["mpjpe"])
+    with pytest.raises(SystemExit):  # one GRU budget: steps or minutes
+        main(["eval", "--baselines", "gru", "--gru-minutes", "1", "--gru-steps", "3", "--data", str(dataset)])
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ from avatarposer.body_model import BodyModel
 from avatarposer.floor import sole_points
 from avatarposer.motion import Motion
 from avatarposer.skeleton import BODY_TO_WORLD, JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS, Skeleton
-from mjcf import cli
+from avatarposer.cli import mjcf as cli
 from mjcf.humanoid import (CONTROL_RATES_HZ, DE_LEVA_SEGMENTS, DEFAULT_MASS_KG, STANDING_POSES, body_mass_fractions,
                            joint_ranges_deg, pose_qpos)
 

@@ -527,7 +527,7 @@ def test_listeners_get_the_avatars_joints_of_every_pose(predictor):
 
 
 def test_view_listener_draws_into_a_real_live_view():
-    from avatarposer.commands.live import _view_listener
+    from avatarposer.cli.live import _view_listener
 
     listener, live = _view_listener(0)
     try:

@@ -10,6 +10,7 @@ import torch
 from torch import nn
 
 from avatarposer import model as model_module
+from avatarposer.cli import convert_official
 from avatarposer.features import TrackerSignals, tracker_features
 from avatarposer.model import (AvatarPoser, CausalAvatarPoser, CheckpointError, Predictor, build_model,
                                load_checkpoint, load_official_state_dict, save_weights)
@@ -107,7 +108,7 @@ def test_convert_official_command_writes_a_loadable_checkpoint(tmp_path, capsys)
     torch.manual_seed(2)
     torch.save(_OfficialAvatarPoser(input_dim=72).state_dict(), tmp_path / "official.pth")
     args = argparse.Namespace(official=tmp_path / "official.pth", out=tmp_path / "converted.pt")
-    assert model_module.run_command(args) == 0
+    assert convert_official.run_command(args) == 0
     assert "4 inputs" in capsys.readouterr().out
     predictor = load_checkpoint(tmp_path / "converted.pt")
     assert predictor.name == "avatarposer" and predictor.num_inputs == 4

@@ -12,7 +12,7 @@ import mjcf
 from avatarposer.metrics import JERK_UNIT, position_metrics
 from avatarposer.motion import Motion, MotionFileError
 from avatarposer.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
-from sim_eval import cli
+from avatarposer.cli import sim_eval as cli
 from sim_eval.metrics import (DYNAMIC_KEYS, KINEMATIC_KEYS, evaluate_plausibility, geom_lowest_heights,
                               geom_lowest_points, humanoid_for, plausibility_metrics)
 from sim_eval.replay import motion_to_qpos, replay_kinematics

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from avatarposer import train as train_module
+from avatarposer.cli import train as train_cli
 from conftest import write_motion_dataset
 from avatarposer.model import build_model, load_checkpoint
 from avatarposer.features import motion_features
@@ -150,14 +151,17 @@ def test_command_refuses_to_overwrite_a_run(tmp_path, monkeypatch):
                               iters=1, threads=1, seed=0, resume=False, ablation=None, augment=None, device="cpu",
                               batch_size=2, checkpoint_every=None, log_every=None)
     with pytest.raises(FileNotFoundError, match="nothing to resume"):
-        train_module.run_command(argparse.Namespace(**{**vars(args), "resume": True}))
-    assert train_module.run_command(args) == 0
+        train_cli.run_command(argparse.Namespace(**{**vars(args), "resume": True}))
+    assert train_cli.run_command(args) == 0
     with pytest.raises(ValueError, match="ckpt.pt exists: pass --resume"):
-        train_module.run_command(args)
+        train_cli.run_command(args)
     with pytest.raises(ValueError, match="--batch-size: a resumed run keeps the batch size"):
-        train_module.run_command(argparse.Namespace(**{**vars(args), "resume": True}))
+        train_cli.run_command(argparse.Namespace(**{**vars(args), "resume": True}))
+    with pytest.raises(ValueError, match=r"\['batch_size'\]: a resumed run keeps these settings"):
+        train_module.resume_config(tmp_path / "run", iters=2, batch_size=4)
+    assert train_module.resume_config(tmp_path / "run", iters=3, threads=2).batch_size == 2
     resumed = argparse.Namespace(**{**vars(args), "resume": True, "iters": 2, "batch_size": None, "checkpoint_every": 0.5})
-    assert train_module.run_command(resumed) == 0
+    assert train_cli.run_command(resumed) == 0
     ckpt = torch.load(tmp_path / "run" / "ckpt.pt", weights_only=True)
     assert ckpt["step"] == 2 and ckpt["config"]["batch_size"] == 2 and ckpt["config"]["checkpoint_minutes"] == 0.5
 

@@ -1,4 +1,5 @@
-"""``avatarposer sim-eval``: physical plausibility of motions, optionally against reference motions."""
+"""``avatarposer sim-eval``: physical plausibility of motions (:mod:`sim_eval.metrics`), optionally against
+reference motions."""
 from __future__ import annotations
 
 import argparse
@@ -9,11 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from avatarposer.atomic import atomic_path, write_text
+from sim_eval.metrics import DYNAMIC_KEYS, KINEMATIC_KEYS, PlausibilityReport, evaluate_plausibility
+from sim_eval.replay import load_motion
+from sim_eval.thresholds import Thresholds
 
-from .metrics import DYNAMIC_KEYS, KINEMATIC_KEYS, PlausibilityReport, evaluate_plausibility
-from .replay import load_motion
-from .thresholds import Thresholds
+from ..atomic import atomic_path, write_text
 
 _CURVES = (("ground_height", "lowest point [m]"), ("foot_slide", "contact foot speed [m/s]"),
            ("jerk", "joint jerk [m/s^3]"), ("self_depth", "self-penetration [m]"),

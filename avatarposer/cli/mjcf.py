@@ -1,4 +1,4 @@
-"""``avatarposer mjcf``: write the SMPL-22 MuJoCo humanoid of a skeleton as MJCF XML."""
+"""``avatarposer mjcf``: write the SMPL-22 MuJoCo humanoid of a skeleton (:func:`mjcf.build_humanoid`) as MJCF XML."""
 from __future__ import annotations
 
 import argparse
@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
-from avatarposer.atomic import write_text
-from avatarposer.skeleton import Skeleton
+from mjcf import DEFAULT_MASS_KG, ActuatorGains, body_weight, build_humanoid
 
-from .humanoid import DEFAULT_MASS_KG, ActuatorGains, build_humanoid, body_weight
+from ..atomic import write_text
+from ..skeleton import Skeleton
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
@@ -40,7 +40,7 @@ def load_skeleton_source(source: str, betas=None):
         raise FileNotFoundError(f"{path}: no such skeleton source "
                                 "(give 'neutral', a motion .npz, a .bvh or an SMPL model .npz)")
     if path.suffix.lower() == ".bvh":
-        from avatarposer.retarget import retarget_bvh
+        from ..retarget import retarget_bvh
 
         return retarget_bvh(path).skeleton, None
     if path.suffix.lower() != ".npz":
@@ -51,12 +51,12 @@ def load_skeleton_source(source: str, betas=None):
     except Exception as exc:
         raise ValueError(f"{path}: cannot read as .npz ({exc})") from exc
     if "v_template" in keys:
-        from avatarposer.body_model import load_body_model
+        from ..body_model import load_body_model
 
         model = load_body_model(path)
         return model.skeleton(betas), model
     if "rest_joints" in keys:
-        from avatarposer.motion import Motion
+        from ..motion import Motion
 
         return Motion.load(path).skeleton, None
     raise ValueError(f"{path}: neither a motion file (rest_joints) nor an SMPL model (v_template); has {sorted(keys)}")

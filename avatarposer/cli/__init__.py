@@ -1,8 +1,11 @@
 """The ``avatarposer`` console command.
 
-Each subcommand lives in the module that does the work; that module defines
-``configure_parser(parser)`` and ``run_command(args) -> int``. Only the chosen
-subcommand's module is imported, so ``avatarposer data ...`` never loads MuJoCo.
+This package is the command-line layer, the only one that uses all three packages
+(``avatarposer``, ``mjcf``, ``sim_eval``) and the only one with argparse. Each subcommand
+has one module here, ``avatarposer/cli/<command>.py``, that defines
+``configure_parser(parser)`` and ``run_command(args) -> int`` and calls the library's
+functions. Only the chosen subcommand's module is imported, so ``avatarposer data ...``
+never loads MuJoCo.
 """
 from __future__ import annotations
 
@@ -14,20 +17,20 @@ import sys
 
 # name: (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("avatarposer.demo", "headset + controllers -> full-body avatar, physics check and video"),
-    "data": ("avatarposer.dataset", "import, export and build motion data (BVH, AMASS)"),
-    "train": ("avatarposer.train", "train an AvatarPoser model"),
-    "eval": ("avatarposer.evaluate", "evaluate a model on motion files (accuracy, optional physics)"),
-    "convert-official": ("avatarposer.model", "convert an official AvatarPoser .pth into a checkpoint"),
-    "mjcf": ("mjcf.cli", "write an SMPL-22 MuJoCo humanoid for a skeleton"),
-    "sim-eval": ("sim_eval.cli", "physical plausibility metrics of motions in MuJoCo"),
-    "render": ("sim_eval.render", "render a motion to MP4 (headless)"),
-    "export": ("sim_eval.export", "export targets for humanoid tracking controllers"),
-    "calibrate": ("avatarposer.commands.calibrate", "measure a user's floor, height, body scale and device offsets"),
-    "live": ("avatarposer.commands.live", "live server for headsets (serve) and a real-time log client (replay)"),
-    "export-onnx": ("avatarposer.commands.export_onnx", "export the streaming network to ONNX for engines"),
-    "view": ("avatarposer.commands.view", "show a motion in the browser (viser)"),
-    "track": ("avatarposer.commands.track", "simulate a humanoid tracking a motion (MPPI), report and video"),
+    "demo": ("avatarposer.cli.demo", "headset + controllers -> full-body avatar, physics check and video"),
+    "data": ("avatarposer.cli.data", "import, export and build motion data (BVH, AMASS)"),
+    "train": ("avatarposer.cli.train", "train an AvatarPoser model"),
+    "eval": ("avatarposer.cli.eval", "evaluate a model on motion files (accuracy, optional physics)"),
+    "convert-official": ("avatarposer.cli.convert_official", "convert an official AvatarPoser .pth into a checkpoint"),
+    "mjcf": ("avatarposer.cli.mjcf", "write an SMPL-22 MuJoCo humanoid for a skeleton"),
+    "sim-eval": ("avatarposer.cli.sim_eval", "physical plausibility metrics of motions in MuJoCo"),
+    "render": ("avatarposer.cli.render", "render a motion to MP4 (headless)"),
+    "export": ("avatarposer.cli.export", "export targets for humanoid tracking controllers"),
+    "calibrate": ("avatarposer.cli.calibrate", "measure a user's floor, height, body scale and device offsets"),
+    "live": ("avatarposer.cli.live", "live server for headsets (serve) and a real-time log client (replay)"),
+    "export-onnx": ("avatarposer.cli.export_onnx", "export the streaming network to ONNX for engines"),
+    "view": ("avatarposer.cli.view", "show a motion in the browser (viser)"),
+    "track": ("avatarposer.cli.track", "simulate a humanoid tracking a motion (MPPI), report and video"),
 }
 
 
@@ -89,7 +92,3 @@ def is_user_error(exc: BaseException) -> bool:
     while tb is not None and tb.tb_next is not None:
         tb = tb.tb_next
     return tb is not None and os.path.abspath(tb.tb_frame.f_code.co_filename).startswith(_package_folders())
-
-
-if __name__ == "__main__":
-    sys.exit(main())

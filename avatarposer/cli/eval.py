@@ -1,0 +1,162 @@
+"""``avatarposer eval``: accuracy (and optionally physical plausibility) of models and baselines.
+
+The flags choose the predictors (checkpoints, :mod:`avatarposer.baselines`) and the motions;
+:mod:`avatarposer.evaluate` scores them. This module composes the layers: ``--physics``
+passes :func:`sim_eval.metrics.plausibility_metrics` and ``--clean``
+:func:`sim_eval.clean.clean_motion` to the evaluation, which never imports ``sim_eval`` itself.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .. import evaluate
+from ..atomic import write_text
+from ..evaluate import (BASELINES, CleanedPredictor, MotionPredictor, Plausibility, compare, content_report,
+                        evenly_spaced, fit_baselines, ground_truth_row, ik_comparison, load_motions, motion_files,
+                        report)
+from ..ik import IK_METHODS
+from ..metrics import markdown_table
+from ..model import DEVICES
+from ..motion import DEFAULT_FPS
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.description = evaluate.__doc__.split("\n\n")[0]
+    parser.add_argument("--checkpoint", nargs="+", default=[], metavar="CKPT",
+                        help="model checkpoint(s), or 'default' for the shipped model; one row each, named by the file "
+                             "(by the run folder for train.py's RUN/ckpt.pt)")
+    parser.add_argument("--baselines", nargs="+", default=[], choices=BASELINES, help="also evaluate these baselines")
+    parser.add_argument("--train-data", nargs="+", default=[], metavar="DIR|FILE",
+                        help="training motions for --baselines (a dataset folder's train.txt, a folder or files)")
+    gru_budget = parser.add_mutually_exclusive_group()
+    gru_budget.add_argument("--gru-minutes", type=float, default=10.0, help="GRU baseline training time [min]")
+    gru_budget.add_argument("--gru-steps", type=int, default=None,
+                            help="train the GRU baseline for this many optimisation steps instead (reproducible)")
+    parser.add_argument("--load-gru", type=Path, default=None, help="use this saved GRU baseline instead of training one")
+    parser.add_argument("--save-gru", type=Path, default=None, help="save the GRU baseline here (.pt)")
+    parser.add_argument("--data", nargs="+", required=True, metavar="DIR|FILE",
+                        help="test motions: a dataset folder (its test.txt, see --split), a folder of motion .npz, "
+                             "or files")
+    parser.add_argument("--split", default="test", metavar="NAME",
+                        help="which list of a dataset folder to evaluate: test (default), test_seen (unseen takes of "
+                             "the training contents, from --split content/performer builds) or train")
+    parser.add_argument("--inputs", type=int, choices=(3, 4), default=None,
+                        help="trackers: 3 (head, wrists) or 4 (+pelvis); default: what the checkpoint was trained with")
+    parser.add_argument("--ik", choices=IK_METHODS, default="fast", help="arm IK refinement (default fast)")
+    parser.add_argument("--device", choices=DEVICES, default="auto",
+                        help="where the networks run: auto (default: CUDA, else MPS, else the CPU), cpu, cuda, mps")
+    parser.add_argument("--compare-ik", action="store_true",
+                        help="also tabulate hand error, MPJPE and time per frame for ik none/fast/adam")
+    parser.add_argument("--max-sequences", type=int, default=None, help="evaluate at most this many (evenly spaced)")
+    parser.add_argument("--json", type=Path, default=None, help="write all results here (JSON)")
+    parser.add_argument("--table", type=Path, default=None, help="write the Markdown table here")
+    parser.add_argument("--save-predictions", type=Path, default=None, metavar="DIR",
+                        help="save each predicted Motion as DIR/<name>.npz (DIR/<method>/<name>.npz for several methods)")
+    parser.add_argument("--physics", action="store_true", help="add MuJoCo plausibility metrics (sim_eval)")
+    parser.add_argument("--clean", action="store_true",
+                        help="also evaluate each checkpoint's predictions cleaned up (sim_eval.clean: stance feet "
+                             "pinned by whole-body IK under the trackers), a row '<name> +clean' each")
+
+
+def _plausibility_function() -> Plausibility:
+    try:
+        from sim_eval.metrics import plausibility_metrics
+    except ImportError as exc:
+        raise ValueError(f"--physics needs the sim_eval package and MuJoCo ({exc})") from exc
+    return plausibility_metrics
+
+
+def _clean_function():
+    try:
+        from sim_eval.clean import clean_motion
+    except ImportError as exc:
+        raise ValueError(f"--clean needs the sim_eval package, MuJoCo and mink ({exc})") from exc
+    return clean_motion
+
+
+def _predictors(args: argparse.Namespace) -> tuple[dict[str, MotionPredictor], int]:
+    predictors: dict[str, MotionPredictor] = {}
+    inputs = set()
+    for ckpt in args.checkpoint:
+        from ..model import load_checkpoint
+
+        predictor = load_checkpoint(ckpt, device=args.device)
+        path = Path(ckpt)
+        name = predictor.name if ckpt == "default" else path.parent.name if path.stem == "ckpt" else path.stem
+        name = name if name not in predictors else ckpt
+        predictors[name] = predictor
+        if args.clean:
+            predictors[f"{name} +clean"] = CleanedPredictor(predictor, _clean_function())
+        inputs.add(predictor.num_inputs)
+    if len(inputs) > 1:
+        raise ValueError(f"the checkpoints take different tracker counts {sorted(inputs)}; evaluate them separately")
+    num_inputs = inputs.pop() if inputs else (args.inputs or 3)
+    if args.inputs is not None and args.inputs != num_inputs:
+        raise ValueError(f"--inputs {args.inputs} does not match the checkpoint, which takes {num_inputs} trackers")
+    if args.baselines:
+        to_fit = set(args.baselines) - ({"gru"} if args.load_gru else set())
+        if to_fit and not args.train_data:
+            raise ValueError("--baselines needs --train-data (the motions to fit them on)")
+        train = [m for _, m in load_motions(motion_files(args.train_data, split="train"))] if to_fit else []
+        predictors.update(fit_baselines(args.baselines, train, args.gru_minutes, args.load_gru, args.save_gru,
+                                        args.gru_steps))
+    if not predictors:
+        raise ValueError("nothing to evaluate: give --checkpoint and/or --baselines")
+    return predictors, num_inputs
+
+
+def json_safe(value):
+    """``value`` (nested dicts, lists and tuples) with NaN and inf as None and numpy scalars as Python numbers."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def run_command(args: argparse.Namespace) -> int:
+    motions = evenly_spaced(load_motions(motion_files(args.data, args.split)), args.max_sequences)
+    predictors, num_inputs = _predictors(args)
+    plausibility = _plausibility_function() if args.physics else None
+    results = compare(predictors, motions, num_inputs, args.ik, plausibility)
+    rows, table = report(results, ground_truth_row(motions, plausibility), args.physics)
+    by_content, content_text = content_report(results, args.physics)
+    out = {"config": {"data": list(map(str, args.data)), "split": args.split, "checkpoints": args.checkpoint,
+                      "baselines": args.baselines, "inputs": num_inputs, "ik": args.ik, "fps": DEFAULT_FPS,
+                      "sequences": len(motions)},
+           "summary": rows,
+           "per_content": by_content,
+           "sequences": {name: [dict(name=r.name, **r.metrics) for r in res] for name, res in results.items()}}
+    text = table + content_text
+    if args.compare_ik:
+        ik_rows = {f"{name} {k}": v for name, p in predictors.items()
+                   for k, v in ik_comparison(p, motions, num_inputs, done={args.ik: results[name]}).items()}
+        out["ik_comparison"] = ik_rows
+        ik_table = markdown_table(ik_rows, ("ms_per_frame",))
+        text += "\nArm IK refinement:\n\n" + ik_table
+    out["table"] = text
+    if args.save_predictions is not None:
+        for name, res in results.items():
+            folder = args.save_predictions if len(results) == 1 else args.save_predictions / _file_safe(name)
+            for r in res:
+                dataclasses.replace(r.prediction, source=f"{name} prediction of {r.name} (ik={args.ik})").save(folder / f"{r.name}.npz")
+    if args.json is not None:
+        write_text(args.json, json.dumps(json_safe(out), indent=2) + "\n")
+    if args.table is not None:
+        write_text(args.table, text)
+    print(text, end="")
+    return 0
+
+
+def _file_safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)

@@ -1,0 +1,71 @@
+"""``avatarposer train --data DIR --out RUN (--minutes M | --iters N) [...]``: the flags of :mod:`avatarposer.train`.
+
+The flags become a :class:`~avatarposer.train.TrainConfig` (a new run: the model's preset and
+the flags; ``--resume``: :func:`~avatarposer.train.resume_config`) and
+:func:`~avatarposer.train.train` runs it. Under ``torchrun -m avatarposer train`` every process
+runs this, and rank 0 prints the checkpoint.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from ..model import DEVICES, MODEL_NAMES
+from ..train import ABLATIONS, CHECKPOINT_FILE, TrainConfig, resume_config, train
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="dataset folder with train.txt (and test.txt) of 60 fps motions")
+    parser.add_argument("--out", required=True, help="run folder: ckpt.pt, log.csv and TensorBoard events")
+    parser.add_argument("--model", choices=MODEL_NAMES, default="default",
+                        help="'avatarposer': the faithful ECCV 2022 network; 'default': the causal network (default)")
+    parser.add_argument("--inputs", type=int, choices=(3, 4), default=3, help="trackers: 3 (head, hands) or 4 (+pelvis)")
+    budget = parser.add_mutually_exclusive_group(required=True)
+    budget.add_argument("--minutes", type=float, help="wall-clock training budget")
+    budget.add_argument("--iters", type=int, help="number of optimisation steps")
+    parser.add_argument("--device", choices=DEVICES, default=None,
+                        help="'auto' (default): CUDA, else MPS, else the CPU; under torchrun each process takes "
+                             "cuda:LOCAL_RANK (nccl) or the CPU (gloo)")
+    parser.add_argument("--batch-size", type=int, default=None, metavar="N",
+                        help="windows per step and process (default: the model's preset, 32 for default, 256 for "
+                             "avatarposer); with torchrun a step trains on N x the number of processes")
+    parser.add_argument("--checkpoint-every", type=float, default=None, metavar="MINUTES",
+                        help="minutes between checkpoints (default 5); one is always written at the end")
+    parser.add_argument("--log-every", type=int, default=None, metavar="STEPS",
+                        help="steps between log rows (default 10); the processes synchronise at each")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads per process (default 1)")
+    parser.add_argument("--seed", type=int, default=0)
+    aug = parser.add_mutually_exclusive_group()
+    aug.add_argument("--augment", dest="augment", action="store_true", default=None,
+                     help="training-time augmentation: mirroring, heading, body size and proportions, speed, "
+                          "tracker noise and dropout (default for --model default)")
+    aug.add_argument("--no-augment", dest="augment", action="store_false", help="train on the clips as they are")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt with its saved config "
+                        "(--device, --threads, --checkpoint-every and --log-every may change)")
+    parser.add_argument("--ablation", choices=ABLATIONS, help="train an ablated model: no-stabilizer (default model: "
+                        "global orientation from the tracked head through the chain), no-fk-loss, regress-pelvis (the pelvis "
+                        "position regressed instead of placed from the head through the chain)")
+
+
+def run_command(args: argparse.Namespace) -> int:
+    runtime = {"threads": args.threads, **({"device": args.device} if args.device else {}),
+               **({"checkpoint_minutes": args.checkpoint_every} if args.checkpoint_every is not None else {}),
+               **({"log_every": args.log_every} if args.log_every is not None else {})}
+    if args.resume:
+        config = resume_config(args.out, minutes=args.minutes or 0.0, iters=args.iters or 0, **runtime)
+        if args.batch_size is not None:
+            raise ValueError("--batch-size: a resumed run keeps the batch size saved in its checkpoint")
+    else:
+        ckpt_path = Path(args.out) / CHECKPOINT_FILE
+        if ckpt_path.exists():
+            raise ValueError(f"{ckpt_path} exists: pass --resume to continue that run, or choose another --out")
+        config = TrainConfig.for_model(args.model, data=str(args.data), out=str(args.out), inputs=args.inputs,
+                                       minutes=args.minutes or 0.0, iters=args.iters or 0, seed=args.seed,
+                                       **runtime, **ABLATIONS.get(args.ablation, {}),
+                                       **({} if args.batch_size is None else {"batch_size": args.batch_size}),
+                                       **({} if args.augment is None else {"augment": args.augment}))
+    path = train(config, resume=args.resume)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"wrote {path}")
+    return 0

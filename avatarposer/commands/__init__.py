@@ -1,1 +1,0 @@
-"""Command-line layer: one module per ``avatarposer`` subcommand (``configure_parser``, ``run_command``)."""
