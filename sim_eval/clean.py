@@ -23,7 +23,8 @@
    toward the warm start that keeps the correction smooth in time. A pin the IK
    misses by more than ``PIN_REACH`` (the leg cannot reach it) ends its stance
    at that frame.
-4. Floor: a foot geom whose lowest point is under the floor gets its sole
+4. Floor: a foot geom whose lowest point is under the floor (out of stance: under
+   ``SWING_CLEARANCE``, a swing foot does not skim the floor) gets its sole
    point lifted by the depth and ``FLOOR_ITERATIONS`` more IK steps (up to
    ``FLOOR_ROUNDS`` times); whatever body point is still under the floor then
    lifts the whole body.
@@ -57,6 +58,8 @@ CONTACT_HEIGHT_OFF = 0.04  # [m] a stance ends when the point rises above this .
 CONTACT_SPEED_OFF = 1.5  # [m/s] ... or moves faster than this
 MIN_STANCE_S = 0.1  # [s] shorter stances are dropped
 BLEND_S = 0.1  # [s] blend from the motion's point to the pin and back, each side of a stance
+LAND_S = 0.05  # [s] the last (first) part of the blend in which the sole comes down to (lifts off) the floor
+SWING_CLEARANCE = 0.01  # [m] a sole point out of stance stays this high (Winter 1992: 1.29 cm minimum toe clearance)
 MAX_SLIDE = 0.15  # [m] a contact whose point slides farther than this from its start is split ...
 REPLANT_S = 0.2  # [s] ... and the foot is released for this long before it is planted again
 
@@ -159,7 +162,10 @@ def pin_targets(points: np.ndarray, found: list[Stance], times: np.ndarray) -> t
     In a stance the target is the pin. Over ``BLEND_S`` before it (after it) the target is the
     motion's own point moved by the offset from that point to the pin at the stance's first (last)
     frame, the offset fading in (out) with the weight, a smoothstep from 0 to 1 (1 to 0); each ramp is
-    cut to half the gap to the point's neighbouring stance. The weight is 1 in a stance, 0 far from one.
+    cut to half the gap to the point's neighbouring stance. The vertical part of the offset fades in
+    over the ramp's last ``LAND_S`` only (out over its first): the foot moves over its pin in the air
+    and comes down onto it, rather than touching the floor early and sliding there. The weight is 1
+    in a stance, 0 far from one.
     """
     t, p = points.shape[:2]
     weight = np.zeros((t, p))
@@ -177,13 +183,18 @@ def pin_targets(points: np.ndarray, found: list[Stance], times: np.ndarray) -> t
                 hi = min(hi, 0.5 * (times[last] + times[group[k + 1].start]))
             before = np.flatnonzero((times >= lo) & (times < times[first]))
             after = np.flatnonzero((times > times[last]) & (times <= hi))
-            for frames, anchor, w in (
-                    (before, first, _smoothstep((times[before] - lo) / max(times[first] - lo, 1e-9))),
-                    (after, last, _smoothstep((hi - times[after]) / max(hi - times[last], 1e-9)))):
+            land = min(LAND_S, times[first] - lo), min(LAND_S, hi - times[last])
+            for frames, anchor, w, wz in (
+                    (before, first, _smoothstep((times[before] - lo) / max(times[first] - lo, 1e-9)),
+                     _smoothstep((times[before] - times[first] + land[0]) / max(land[0], 1e-9))),
+                    (after, last, _smoothstep((hi - times[after]) / max(hi - times[last], 1e-9)),
+                     _smoothstep((times[last] + land[1] - times[after]) / max(land[1], 1e-9)))):
                 take = w > weight[frames, j]
-                frames, w = frames[take], w[take]
+                frames, w, wz = frames[take], w[take], wz[take]
                 weight[frames, j] = w
-                targets[frames, j] = points[frames, j] + w[:, None] * (s.pin - points[anchor, j])
+                offset = s.pin - points[anchor, j]
+                targets[frames, j, :2] = points[frames, j, :2] + w[:, None] * offset[:2]
+                targets[frames, j, 2] = points[frames, j, 2] + wz * offset[2]
             weight[first:last + 1, j] = 1.0
             targets[first:last + 1, j] = s.pin
     return targets, weight
@@ -317,8 +328,10 @@ class _Solver:
             self.pins[k].set_position_cost(PIN_COST * weight[k])
         cfg.update(q0)
         self._steps(tasks + [self.pins[k] for k in np.flatnonzero(active)], iterations)
-        for _ in range(FLOOR_ROUNDS):  # lift the sole point of every foot geom under the floor by its depth
-            depth = -_lowest(self.model, data, self.foot_geoms)
+        # Out of stance a foot geom keeps SWING_CLEARANCE (less while its pin blends in or out), in stance 0.
+        floor = SWING_CLEARANCE * (1.0 - weight)
+        for _ in range(FLOOR_ROUNDS):  # lift the sole point of every foot geom under its floor by the depth
+            depth = floor - _lowest(self.model, data, self.foot_geoms)
             low = depth > FLOOR_TOLERANCE
             if not low.any():
                 break

@@ -2,17 +2,21 @@
 
 Kinematic metrics (from one replay with ``mj_kinematics`` and body-body ``mj_collision``):
 
-* foot skating: horizontal slip speed of the foot geoms (heel and toe boxes)
-  while in contact. A (geom, frame pair) sample is in contact when the geom's
-  lowest point is under ``contact_height`` in both frames AND moves vertically
-  slower than ``contact_speed`` between them (a landing or lifting foot is not
-  standing). The slip is that of the material point that is lowest in the
-  first frame, so rolling over a heel or toe edge is not skating.
+* foot skating: horizontal slip speed of the foot geoms (heel and toe)
+  while in contact (:func:`contact_windows`). A frame pair is in contact when
+  the geom's lowest point is under ``contact_height`` in both frames AND moves
+  vertically slower than ``contact_speed`` between them (a landing or lifting
+  foot is not standing); a contact window is ``contact_window`` seconds of
+  such pairs in a row (a foot brushing past the floor is not standing either).
+  The slip of a window is the horizontal displacement of the material point
+  that is lowest in its first frame, carried with the geom to its last frame,
+  over the window's duration: rolling over a heel or toe edge is not skating,
+  and a sustained slide is, while capture noise averages out.
   ``foot_skate_speed_cm_s`` is the mean and ``foot_skate_median_cm_s`` the
-  median over contacting samples (the median ignores the few frames around
-  heel strike and toe-off), ``foot_skate_ratio`` the share of frame pairs in
-  which a contacting foot geom slips faster than ``skate_speed``, and
-  ``foot_contact_ratio`` the share of frame pairs with any foot geom in contact.
+  median over contact windows (geom, start frame), ``foot_skate_ratio`` the
+  share of window starts at which a contacting foot geom slips faster than
+  ``skate_speed``, and ``foot_contact_ratio`` the share of frame pairs inside
+  some contact window.
 * ground penetration: depth of the lowest body point under the floor (z = 0),
   counted where deeper than ``penetration_tolerance``: mean over all frames, max, share of frames.
 * floating: height of the lowest body point above the floor, counted where
@@ -87,8 +91,8 @@ DYNAMIC_KEYS: tuple[str, ...] = ("residual_force_bw", "residual_force_max_bw", "
 class PlausibilityReport:
     """Scalars (``KINEMATIC_KEYS`` and, if computed, ``DYNAMIC_KEYS``) and per-frame curves.
 
-    Curves: ``ground_height`` (T,) lowest body point [m]; ``flight`` (T,) 1 in flight, else 0; ``foot_slide`` (T-1,)
-    fastest contacting foot geom per frame pair [m/s] (0 without contact);
+    Curves: ``ground_height`` (T,) lowest body point [m]; ``flight`` (T,) 1 in flight, else 0; ``foot_slide`` (T-w,)
+    fastest contacting foot geom per contact window starting at frame t [m/s] (0 without contact; w frame pairs);
     ``jerk`` (T-3,) mean joint jerk [m/s^3]; ``self_contacts`` (T,);
     ``self_depth`` (T,) summed depth [m]; with dynamics ``residual_force``,
     ``residual_torque``, ``contact_force`` (T,) (NaN at the first and last frame).
@@ -219,15 +223,36 @@ def _support_points(model: mujoco.MjModel, geom_xpos: np.ndarray, geom_xmat: np.
 
 
 # -------------------------------------------------------------- kinematic ---
-def _slip_speed(points: np.ndarray, geom_xpos: np.ndarray, geom_xmat: np.ndarray) -> np.ndarray:
-    """(T-1, n) horizontal displacement [m] from frame t to t+1 of the material point at ``points[t]``.
+def _slip_speed(points: np.ndarray, geom_xpos: np.ndarray, geom_xmat: np.ndarray, lag: int = 1) -> np.ndarray:
+    """(T-lag, n) horizontal displacement [m] from frame t to t+lag of the material point at ``points[t]``.
 
     The point (e.g. a geom's lowest point) is carried with its geom, so a foot
     rolling over its toe edge does not slip while a sliding one does.
     """
-    local = np.einsum("tgji,tgj->tgi", geom_xmat[:-1], points[:-1] - geom_xpos[:-1])
-    moved = geom_xpos[1:] + np.einsum("tgij,tgj->tgi", geom_xmat[1:], local)
-    return np.linalg.norm(moved[..., :2] - points[:-1, :, :2], axis=-1)
+    local = np.einsum("tgji,tgj->tgi", geom_xmat[:-lag], points[:-lag] - geom_xpos[:-lag])
+    moved = geom_xpos[lag:] + np.einsum("tgij,tgj->tgi", geom_xmat[lag:], local)
+    return np.linalg.norm(moved[..., :2] - points[:-lag, :, :2], axis=-1)
+
+
+def _windows(mask: np.ndarray, n: int) -> np.ndarray:
+    """(T-n+1, ...) bool: ``mask`` (T, ...) holds at all of t..t+n-1 (empty when T < n)."""
+    done = np.cumsum(np.concatenate([np.zeros((1,) + mask.shape[1:]), mask]), 0)
+    return (done[n:] - done[:-n]) == n
+
+
+def contact_windows(z: np.ndarray, fps: float, th: Thresholds) -> tuple[np.ndarray, int]:
+    """Contact windows of foot geoms from their (T, n) lowest-point heights ``z`` [m].
+
+    A frame pair (t, t+1) is in contact when both heights are under
+    ``th.contact_height`` and the vertical speed is under ``th.contact_speed``;
+    a window is ``w = round(th.contact_window * fps)`` consecutive such pairs
+    (at least 1, at most T-1). Returns ``((T-w, n) bool: the window starting
+    at frame t, w)``.
+    """
+    pair = (z[:-1] < th.contact_height) & (z[1:] < th.contact_height) & (np.abs(np.diff(z, axis=0)) * fps
+                                                                          < th.contact_speed)
+    w = int(min(max(1, round(th.contact_window * fps)), max(1, len(z) - 1)))
+    return _windows(pair, w), w
 
 
 def _com_heights(model: mujoco.MjModel, traj: Trajectory) -> np.ndarray:
@@ -264,15 +289,16 @@ def _kinematic_metrics(model: mujoco.MjModel, traj: Trajectory, fps: float, th: 
     if min(feet) < 0:
         raise ValueError(f"model has no foot geoms {FOOT_GEOMS}; build it with mjcf.build_humanoid")
     low = geom_lowest_points(model, traj.geom_xpos, traj.geom_xmat, feet)  # (T, 4, 3)
-    z = low[..., 2]
-    still = np.abs(np.diff(z, axis=0)) * fps < th.contact_speed
-    contact = (z[:-1] < th.contact_height) & (z[1:] < th.contact_height) & still  # (T-1, 4)
-    speed = _slip_speed(low, traj.geom_xpos[:, feet], traj.geom_xmat[:, feet]) * fps
+    contact, w = contact_windows(low[..., 2], fps, th)  # (T-w, 4) windows of w frame pairs
+    speed = _slip_speed(low, traj.geom_xpos[:, feet], traj.geom_xmat[:, feet], w) * fps / w  # (T-w, 4) [m/s]
     slide = np.where(contact, speed, 0.0).max(1) if len(speed) else np.zeros(0)
+    pairs = np.zeros((max(len(low) - 1, 0), len(feet)), bool)  # frame pairs inside some contact window
+    for k in range(w):
+        pairs[k:k + len(contact)] |= contact
     scalars["foot_skate_speed_cm_s"] = 100 * float(speed[contact].mean()) if contact.any() else 0.0
     scalars["foot_skate_median_cm_s"] = 100 * float(np.median(speed[contact])) if contact.any() else 0.0
     scalars["foot_skate_ratio"] = float((slide > th.skate_speed).mean()) if len(slide) else math.nan
-    scalars["foot_contact_ratio"] = float(contact.any(1).mean()) if len(slide) else math.nan
+    scalars["foot_contact_ratio"] = float(pairs.any(1).mean()) if len(pairs) else math.nan
 
     joints = traj.joint_positions()
     if len(joints) >= JITTER_MIN_FRAMES:  # the jitter of ``avatarposer eval``, here in m/s^3 (eval: 10^2 m/s^3)

@@ -10,20 +10,28 @@ class Thresholds:
 
     Attributes:
         contact_height: a foot geom is in contact when its lowest point (the
-            sole) is below this height [m] in both of two consecutive frames.
-            1 cm: a swing foot passes the floor at its minimum toe clearance,
-            1.29 +- 0.45 cm at about 4.6 m/s (Winter, "Foot trajectory in human
-            gait", Physical Therapy 1992), so a wider band counts those passes
-            as contacts that skate at 4 m/s: with 2 cm (GMD's 5 cm on the SMPL
-            toe joint, Karunratanakul et al. ICCV 2023, minus the 3 cm from
-            the joint to the sole) clean Bandai walks skated 12-24 cm/s on average.
+            sole) is below this height [m]: 5 mm, ``penetration_tolerance``, the
+            band PhysDiff's Penetrate and Float treat as on the floor. A swing
+            foot passes the floor at its minimum toe clearance, 1.29 +- 0.45 cm
+            at about 4.6 m/s (Winter, "Foot trajectory in human gait", Physical
+            Therapy 1992), and a heel comes in for heel strike a few mm up at
+            2-3 m/s (Bandai elderly walks): a wider band counts those passes as
+            contacts that skate at metres per second (with 1 cm, clean Bandai
+            walks at 30 fps skated 3-20 cm/s on average; with GMD's 5 cm on the
+            SMPL toe joint, Karunratanakul et al. ICCV 2023, more).
         contact_speed: a foot geom in that band is in contact only while its
-            lowest point moves vertically slower than this [m/s] between the
-            two frames. A sole on the floor cannot move vertically; one that
-            comes down or lifts off faster is landing or pushing off (heel
-            strike, toe-off), not standing. 0.1 m/s is 3 mm per frame at 30
-            fps, under ``penetration_tolerance``, while heels come down at
-            0.3-0.5 m/s in the Bandai walks.
+            lowest point moves vertically slower than this [m/s] between two
+            frames. A sole on the floor cannot move vertically; one that comes
+            down or lifts off faster is landing or pushing off (heel strike,
+            toe-off), not standing. 0.1 m/s is 3 mm per frame at 30 fps, while
+            heels come down at 0.3-0.5 m/s in the Bandai walks.
+        contact_window: a contact lasts at least this long [s] (``round(window
+            * fps)`` frame pairs, at least one), and skating is the slip over
+            such a window: the horizontal displacement of the sole's material
+            point from the window's first frame to its last, over its duration.
+            Standing takes longer than a foot brushing past the floor, and a
+            sustained slide adds up over 0.1 s while 1 mm capture noise does not
+            (per frame pair it reads 4 cm/s at 30 fps, over 0.1 s 1.4 cm/s).
         skate_speed: a contacting foot geom skates when its horizontal slip
             speed exceeds this [m/s]; 0.5 m/s is GMD's 2.5 cm skid per frame at
             HumanML3D's 20 fps.
@@ -54,8 +62,9 @@ class Thresholds:
             the two with margin for 30 fps finite differences.
     """
 
-    contact_height: float = 0.01
+    contact_height: float = 0.005
     contact_speed: float = 0.1
+    contact_window: float = 0.1
     skate_speed: float = 0.5
     penetration_tolerance: float = 0.005
     support_height: float = 0.02

@@ -58,9 +58,16 @@ def test_pins_are_the_mean_position_on_the_floor_and_blend_without_a_jump():
     np.testing.assert_allclose(targets[15:45, 0], np.broadcast_to(found[0].pin, (30, 3)))
     assert np.all(weight[15:45] == 1) and weight[0, 0] == 0 and weight[-1, 0] == 0
     assert 0 < weight[12, 0] < 1 and 0 < weight[47, 0] < 1
-    shift = np.linalg.norm(np.diff(targets[:, 0] - points[:, 0], axis=0), axis=-1)
-    offset = np.linalg.norm(found[0].pin - points[[15, 44], 0], axis=-1).max()  # the pin's offset at the ends
-    assert shift.max() <= 1.5 * offset / (clean.BLEND_S * FPS) + 1e-9  # a smoothstep's steepest: no pop
+    shift = np.diff(targets[:, 0] - points[:, 0], axis=0)
+    offset = found[0].pin - points[[15, 44], 0]  # the pin's offset at the ends
+    steepest = 1.5  # a smoothstep's steepest slope: no pop
+    horizontal = np.linalg.norm(offset[:, :2], axis=-1).max()
+    assert np.linalg.norm(shift[:, :2], axis=-1).max() <= steepest * horizontal / (clean.BLEND_S * FPS) + 1e-9
+    assert np.abs(shift[:, 2]).max() <= steepest * np.abs(offset[:, 2]).max() / (clean.LAND_S * FPS) + 1e-9
+    land = round(clean.LAND_S * FPS)  # the foot moves over its pin in the air, then comes down onto it
+    np.testing.assert_array_equal(targets[:15 - land, 0, 2], points[:15 - land, 0, 2])
+    np.testing.assert_array_equal(targets[45 + land:, 0, 2], points[45 + land:, 0, 2])
+    assert np.all(targets[15 - land:15, 0, 2] < points[15 - land:15, 0, 2] + 1e-12)
 
 
 def test_clean_walk_stops_the_sliding_feet():
@@ -73,6 +80,31 @@ def test_clean_walk_stops_the_sliding_feet():
     pos, rot = cleaned.forward_kinematics()
     assert sole_points(pos, rot, cleaned.rest_joints)[..., 2].min() > -1e-3
     assert cleaned.num_frames == slid.num_frames and cleaned.source.endswith("+clean")
+
+
+def test_swing_feet_keep_their_clearance():
+    """Out of stance no foot geom skims the floor: each stays SWING_CLEARANCE up (the IK to 2 mm)."""
+    import mujoco
+
+    from mjcf.humanoid import FOOT_GEOMS
+    from sim_eval.metrics import geom_lowest_heights, humanoid_for
+    from sim_eval.replay import motion_to_qpos, replay_kinematics
+
+    slid, _ = _sliding_walk()
+    slid = dataclasses.replace(slid, trans=slid.trans - [0.0, 0.0, 0.015])  # swing feet 3 mm up, stances under
+    cleaned = clean.clean_motion(slid)
+    pos, rot = slid.forward_kinematics()
+    points = sole_points(pos, rot, slid.rest_joints)
+    t = np.arange(slid.num_frames) / FPS
+    _, weight = clean.pin_targets(points, clean.stances(points, clean.foot_contacts(points, t), t), t)
+    model = humanoid_for(cleaned)
+    feet = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, n) for n in FOOT_GEOMS]  # sole_points' order
+    for motion, low_ok in ((slid, False), (cleaned, True)):
+        traj = replay_kinematics(model, motion_to_qpos(motion))
+        low = geom_lowest_heights(model, traj.geom_xpos, traj.geom_xmat)[:, feet]
+        swing = weight == 0
+        assert swing.any()
+        assert (low[swing].min() > clean.SWING_CLEARANCE - 0.002) == low_ok, low[swing].min()
 
 
 def test_clean_walk_keeps_the_tracked_head_and_wrists():

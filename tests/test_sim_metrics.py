@@ -122,19 +122,40 @@ def test_foot_sliding_at_a_known_speed(speed):
 
 @pytest.mark.parametrize("sink, contact", [(0.05, True), (0.15, False)])
 def test_a_sole_moving_vertically_is_not_in_contact(sink, contact):
-    """Sliding 0.3 m/s inside the 1 cm band while sinking at ``sink`` m/s: contact only under contact_speed."""
+    """Sliding 0.3 m/s inside the 5 mm band while sinking at ``sink`` m/s: contact only under contact_speed."""
     t = np.arange(6) / FPS
-    motion = _shifted(_standing(6), np.stack([0.3 * t, 0 * t, 0.009 - sink * t], 1))
+    motion = _shifted(_standing(6), np.stack([0.3 * t, 0 * t, 0.0045 - sink * t], 1))
     s = plausibility_metrics(motion, dynamics=False)
     assert s["foot_contact_ratio"] == (1.0 if contact else 0.0)
     assert s["foot_skate_speed_cm_s"] == pytest.approx(30.0 if contact else 0.0, rel=1e-6)
 
 
-def test_median_skating_ignores_a_short_slip():
-    x = np.clip(np.arange(31) - 6, 0, 12) / FPS  # still, sliding at 1 m/s for 12 of the 30 frame pairs, still
-    s = plausibility_metrics(_shifted(_standing(31), np.stack([x, 0 * x, 0 * x], 1)), dynamics=False)
+def test_a_foot_brushing_past_the_floor_is_not_a_contact():
+    """In the air but for 3 frames on the floor at 3 m/s (a swing foot's pass): shorter than contact_window."""
+    frames = 40
+    t = np.arange(frames) / FPS
+    z = np.where(np.abs(np.arange(frames) - 20) <= 1, 0.0, 0.1)
+    s = plausibility_metrics(_shifted(_standing(frames), np.stack([3.0 * t, 0 * t, z], 1)), dynamics=False)
+    assert 3 < Thresholds().contact_window * FPS
+    assert s["foot_contact_ratio"] == 0.0 and s["foot_skate_speed_cm_s"] == 0.0
+    longer = np.where(np.abs(np.arange(frames) - 20) <= 6, 0.0, 0.1)  # 13 frames on the floor: a skid
+    skid = plausibility_metrics(_shifted(_standing(frames), np.stack([3.0 * t, 0 * t, longer], 1)), dynamics=False)
+    assert skid["foot_skate_speed_cm_s"] == pytest.approx(300.0, rel=1e-6) and skid["foot_skate_ratio"] > 0
+
+
+def test_skating_is_the_slip_over_a_contact_window():
+    """Still, 4 frame pairs sliding at 1 m/s, still: every window covering the slide reads its share, the median 0."""
+    frames = 61
+    x = np.clip(np.arange(frames) - 20, 0, 4) / FPS
+    s = plausibility_metrics(_shifted(_standing(frames), np.stack([x, 0 * x, 0 * x], 1)), dynamics=False)
+    w = round(Thresholds().contact_window * FPS)
     assert s["foot_skate_median_cm_s"] == pytest.approx(0.0, abs=1e-9)
-    assert s["foot_skate_speed_cm_s"] == pytest.approx(100 * 12 / 30)
+    # each sliding pair lies in w windows of w / FPS seconds: the mean is the displacement * FPS over the windows
+    assert s["foot_skate_speed_cm_s"] == pytest.approx(100 * x[-1] * FPS / (frames - w), rel=1e-6)
+    noisy = _shifted(_standing(frames), np.random.default_rng(0).normal(0, 0.001, (frames, 3)) * [1, 1, 0])
+    per_pair = plausibility_metrics(noisy, thresholds=Thresholds(contact_window=0.0), dynamics=False)
+    windowed = plausibility_metrics(noisy, dynamics=False)
+    assert windowed["foot_skate_speed_cm_s"] < 0.5 * per_pair["foot_skate_speed_cm_s"]  # 1 mm noise averages out
 
 
 def test_hinge_model_gives_the_same_metrics():
