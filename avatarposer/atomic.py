@@ -12,6 +12,8 @@ written to for ``STALE_SECONDS``.
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import re
 import tempfile
@@ -94,3 +96,21 @@ def write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` atomically."""
     with atomic_path(path) as tmp:
         Path(tmp).write_text(text)
+
+
+def json_safe(value):
+    """``value`` (nested dicts, lists, tuples, numpy arrays and scalars) as plain JSON types; NaN and inf as None."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):  # numpy arrays and scalars
+        value = value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def write_json(path: str | os.PathLike, value, indent: int = 2) -> None:
+    """Write ``value`` to ``path`` atomically as strict JSON (:func:`json_safe`: NaN and inf become null)."""
+    write_text(path, json.dumps(json_safe(value), indent=indent, allow_nan=False) + "\n")

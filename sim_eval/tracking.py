@@ -64,8 +64,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 import mjcf
+from avatarposer.heading import facing_rotations_np
 from avatarposer.motion import Motion
 from avatarposer.skeleton import JOINT_NAMES
+from avatarposer.splines import slerp
 from sim_eval.export import qpos_velocity
 from sim_eval.mpc import STATE_SPEC, BatchRollout, MPPIConfig, MPPIPlanner, interpolate_knots
 from sim_eval.replay import check_motion, motion_to_qpos, qpos_to_motion
@@ -89,9 +91,12 @@ NOISE_SCALE: dict[str, float] = {
     "neck": 0.2, "head": 0.2,
 }
 KEY_JOINTS: tuple[int, ...] = (0, 4, 5, 7, 8, 10, 11, 20, 21)  # pelvis, knees, ankles, toes, wrists (SMPL)
+FOOT_JOINTS: tuple[int, ...] = (7, 8, 10, 11)  # ankles and toes (SMPL)
+PLANTED_HEIGHT = 0.02  # [m] a reference foot joint this close to its lowest height ...
+PLANTED_SPEED = 0.3  # [m/s] ... moving horizontally slower than this is planted (a footstep to hit)
 COST_WEIGHTS: dict[str, float] = {
     "mean_position": 100.0, "key_position": 30.0, "root_orientation": 3.0, "mean_velocity": 30.0, "key_velocity": 3.0,
-    "joint_velocity": 0.001, "control": 1.0, "fall": 1000.0,
+    "joint_velocity": 0.001, "control": 1.0, "fall": 1000.0, "footstep": 0.0,
 }
 SMOOTH_ABS_M = 0.01  # [m] (and m/s) smoothing of the smooth-abs norms
 FALL_PENALTY_HEIGHT = 0.6  # pelvis height over its target height below which a rollout pays COST_WEIGHTS["fall"]
@@ -266,6 +271,7 @@ class _Reference:
         self.joints = np.concatenate([joints, np.repeat(joints[-1:], pad, 0)])  # (F + pad, 22, 3)
         quat = Rotation.from_matrix(rots[:, 0]).as_quat(scalar_first=True)
         self.root_quat = np.concatenate([quat, np.repeat(quat[-1:], pad, 0)])
+        self.planted = planted_feet(self.joints, FRAME_HZ)  # (F + pad, 4) the reference's stance feet
         # Servo targets per step s (time s * dt): reference angle, linear between frames, plus velocity feed-forward.
         n_steps = (self.num_frames - 1) * self.steps_per_frame + 1 + pad_steps
         f = np.minimum(np.arange(n_steps) / self.steps_per_frame, self.num_frames - 1)
@@ -279,6 +285,17 @@ class _Reference:
         self.ctrl = (q + kd_ratio * v)[:, hinge]  # (n_steps, nu) in actuator order
         root = np.concatenate([qpos[:, :7], np.repeat(qpos[-1:, :7], pad, 0)])
         self.mocap = root[np.minimum(np.arange(n_steps) // self.steps_per_frame, len(root) - 1)]
+
+
+def planted_feet(joints: np.ndarray, fps: float) -> np.ndarray:
+    """(F, 4) bool: ``FOOT_JOINTS`` of (F, 22, 3) world ``joints`` [m] that stand on the floor.
+
+    A foot joint is planted while it is within ``PLANTED_HEIGHT`` of its lowest height in the clip
+    and moves horizontally slower than ``PLANTED_SPEED``.
+    """
+    feet = joints[:, FOOT_JOINTS]
+    speed = np.linalg.norm(np.gradient(feet[..., :2], 1.0 / fps, axis=0), axis=-1) if len(feet) > 1 else 0 * feet[..., 0]
+    return (feet[..., 2] < feet[..., 2].min(0) + PLANTED_HEIGHT) & (speed < PLANTED_SPEED)
 
 
 def fit_hinge_angles(rotations: Rotation, lo: np.ndarray, hi: np.ndarray, iterations: int = 20) -> np.ndarray:
@@ -348,6 +365,7 @@ def _rollout_costs(sensors: np.ndarray, states: np.ndarray, offsets: np.ndarray,
     w = COST_WEIGHTS
     cost = w["mean_position"] * _smooth_abs(mean)
     cost = cost + w["key_position"] * _smooth_abs(err[:, :, KEY_JOINTS] - mean[:, :, None]).sum(-1)
+    cost = cost + w["footstep"] * (_smooth_abs(err[:, :, FOOT_JOINTS]) * ref.planted[k][None]).sum(-1)
     dot = np.abs((sensors[:, j, 66:70] * ref.root_quat[k][None]).sum(-1))
     cost = cost + w["root_orientation"] * 2 * np.arccos(np.clip(dot, 0.0, 1.0))
     vel = np.diff(err, axis=1, prepend=err[:, :1]) * FRAME_HZ
@@ -458,9 +476,13 @@ def track_motion(motion: Motion, residual_force: bool = False, config: TrackingC
         rest_joints=motion.rest_joints.copy(), cpu_seconds=time.process_time() - cpu_start, seed=config.seed)
 
 
-def stitch_motions(motions, blend_seconds: float = 0.5) -> Motion:
+def stitch_motions(motions, blend_seconds: float = 0.5, search_seconds: float = 1.0) -> Motion:
     """One motion playing ``motions`` in sequence, each next clip aligned to the previous one and cross-faded.
 
+    The seam is a motion-graph transition (Kovar et al., SIGGRAPH 2002): within the last
+    ``search_seconds`` of the clip so far and the first ``search_seconds`` of the next one, the cut
+    frames are the pair whose poses match best over the blend (:func:`_transition`): the same gait
+    phase, so the cross-fade does not drag a foot between two stances. 0 cuts at the ends.
     Each next clip (resampled to the first clip's fps) is turned about the
     vertical (world z) and moved horizontally so that its first frame has the
     pelvis heading (:func:`avatarposer.heading.facing_rotations_np` of the pelvis
@@ -468,20 +490,20 @@ def stitch_motions(motions, blend_seconds: float = 0.5) -> Motion:
     ``blend_seconds`` before its end; its heights are kept. The overlapping
     ``round(blend_seconds * fps)`` frames are cross-faded with weights rising
     linearly from the previous clip to the next (positions linear, joint and root
-    rotations by slerp). The result has ``sum(F_i) - (len(motions) - 1) * blend``
-    frames, the first clip's skeleton and fps.
+    rotations by slerp). The result has the first clip's skeleton and fps, and, with
+    ``search_seconds=0``, ``sum(F_i) - (len(motions) - 1) * blend`` frames (each seam's search
+    trims up to ``round(search_seconds * fps)`` frames from either side).
 
     Raises ValueError for fewer than one motion, different skeletons, a
     negative blend or clips no longer than the blend.
     """
-    from avatarposer.heading import facing_rotations_np
-    from avatarposer.splines import slerp
-
     motions = list(motions)
     if not motions:
         raise ValueError("stitch_motions needs at least one motion")
     if not blend_seconds >= 0:
         raise ValueError(f"blend_seconds must be >= 0, got {blend_seconds}")
+    if not search_seconds >= 0:
+        raise ValueError(f"search_seconds must be >= 0, got {search_seconds}")
     out = motions[0]
     n = int(round(blend_seconds * out.fps))
     for k, nxt in enumerate(motions[1:], 1):
@@ -493,6 +515,8 @@ def stitch_motions(motions, blend_seconds: float = 0.5) -> Motion:
         if min(out.num_frames, nxt.num_frames) <= n:
             raise ValueError(f"clips must be longer than the {n}-frame blend; motion {k} has {nxt.num_frames} "
                              f"frames, the stitch so far {out.num_frames}")
+        cut, begin = _transition(out, nxt, n, int(round(search_seconds * out.fps)))
+        out, nxt = out.slice(0, cut + n), nxt.slice(begin, nxt.num_frames)
         start = out.num_frames - n
         root_a = Rotation.from_rotvec(out.poses[start, 0]).as_matrix()
         root_b = Rotation.from_rotvec(nxt.poses[:, 0])
@@ -513,3 +537,36 @@ def stitch_motions(motions, blend_seconds: float = 0.5) -> Motion:
         out = Motion(np.concatenate([out.poses[:start], poses]), np.concatenate([out.trans[:start], trans]),
                      out.rest_joints.copy(), out.fps, f"{out.source} + {nxt.source}")
     return out
+
+
+def _pose_features(motion: Motion) -> np.ndarray:
+    """(F, 22, 3) joints relative to the pelvis in the pelvis's heading frame, plus the pelvis height [m]."""
+    joints, rots = motion.forward_kinematics()
+    yaw = facing_rotations_np(rots[:, 0])  # (F, 3, 3)
+    rel = np.einsum("fji,fkj->fki", yaw, joints - joints[:, :1])
+    rel[:, 0, 2] = joints[:, 0, 2]
+    return rel
+
+
+def _transition(a: Motion, b: Motion, n: int, search: int) -> tuple[int, int]:
+    """Frames ``(cut, begin)``: ``a`` blends into ``b`` over ``a[cut:cut + n]`` and ``b[begin:begin + n]``.
+
+    Minimises the summed squared joint distance (:func:`_pose_features`) at the blend's first,
+    middle and last frame over ``cut`` in the last ``search`` frames before ``a.num_frames - n`` and
+    ``begin`` in the first ``search`` frames of ``b`` (keeping ``b`` longer than the blend); ties go to
+    the longest result.
+    """
+    last = a.num_frames - n
+    cuts = np.arange(max(0, last - search), last + 1)
+    begins = np.arange(0, max(1, min(search + 1, b.num_frames - n)))
+    if len(cuts) == 1 and len(begins) == 1:
+        return int(cuts[0]), int(begins[0])
+    fa, fb = _pose_features(a), _pose_features(b)
+    cost = np.zeros((len(cuts), len(begins)))
+    for k in sorted({0, n // 2, max(n - 1, 0)}):
+        da = fa[cuts + k].reshape(len(cuts), -1)
+        db = fb[begins + k].reshape(len(begins), -1)
+        cost += ((da[:, None] - db[None]) ** 2).sum(-1)
+    cost += 1e-9 * ((last - cuts)[:, None] + begins[None])  # ties: keep the most frames
+    i, j = np.unravel_index(np.argmin(cost), cost.shape)
+    return int(cuts[i]), int(begins[j])

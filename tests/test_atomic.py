@@ -51,3 +51,16 @@ def test_stale_temporaries_are_removed_on_the_next_write_into_the_folder(tmp_pat
     atomic.write_text(tmp_path / "new.txt", "again")
     assert dead.exists()
     assert atomic.remove_stale_temporaries(tmp_path) == [dead]
+
+
+def test_write_json_is_strict_json_with_nan_as_null(tmp_path):
+    import json
+
+    import numpy as np
+
+    from avatarposer.atomic import write_json
+
+    path = tmp_path / "r.json"
+    write_json(path, {"a": float("nan"), "b": np.float32(1.5), "c": np.arange(2), "d": (np.int64(3), float("inf"))})
+    assert json.loads(path.read_text()) == {"a": None, "b": 1.5, "c": [0, 1], "d": [3, None]}
+    assert "NaN" not in path.read_text()

@@ -19,8 +19,6 @@ from avatarposer.skeleton import NEUTRAL_REST_JOINTS
 from avatarposer.synthetic import synthetic_motion
 from avatarposer.train import TrainConfig, pose_loss, train
 
-torch.set_num_threads(1)
-
 SMALL = dict(embed_dim=32, num_heads=4, ff_dim=64)
 ACCELERATORS = [pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA")),
                 pytest.param("mps", marks=pytest.mark.skipif(not torch.backends.mps.is_available(), reason="no MPS"))]

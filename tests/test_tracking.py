@@ -108,7 +108,7 @@ def test_stitched_walk_is_continuous_and_aligned():
     b = _standing(seconds=1.0)
     b.poses[:, 0] = (Rotation.from_euler("z", 90, degrees=True) * Rotation.from_rotvec(b.poses[:, 0])).as_rotvec()
     b.trans[:, 0] = 5.0 + np.linspace(0.0, 1.0, b.num_frames)  # faces +x, walks along +x
-    s = tracking.stitch_motions([a, b], blend_seconds=0.2)
+    s = tracking.stitch_motions([a, b], blend_seconds=0.2, search_seconds=0.0)
     n = 6
     assert s.num_frames == a.num_frames + b.num_frames - n
     joints, _ = s.forward_kinematics()
@@ -120,6 +120,24 @@ def test_stitched_walk_is_continuous_and_aligned():
         tracking.stitch_motions([a, Motion(b.poses, b.trans, b.rest_joints * 1.1, b.fps)])
     with pytest.raises(ValueError, match="longer than"):
         tracking.stitch_motions([a, b.slice(0, 3)], blend_seconds=0.2)
+
+
+@pytest.mark.shared
+def test_stitch_cuts_where_the_gait_phases_match(real_walk):
+    """A real walk, then the same walk 0.4 s into its cycle: the seam matches the gait phase."""
+    fps = real_walk.fps
+    walk = real_walk.slice(0, int(5 * fps))
+    b = walk.slice(int(0.4 * fps), walk.num_frames)
+    n = int(round(0.2 * fps))
+    s = tracking.stitch_motions([walk, b], blend_seconds=n / fps, search_seconds=1.0)
+    joints, _ = s.forward_kinematics()
+    cut, begin = tracking._transition(walk, b, n, int(round(fps)))
+    feat_a, feat_b = tracking._pose_features(walk), tracking._pose_features(b)
+    matched = np.abs(feat_a[cut:cut + n] - feat_b[begin:begin + n]).max()
+    naive = np.abs(feat_a[-n:] - feat_b[:n]).max()
+    assert matched < 0.25 * naive, (matched, naive)  # the same phase, not the ends of the clips
+    assert s.num_frames == cut + n + (b.num_frames - begin) - n
+    assert np.linalg.norm(np.diff(joints[:, 0], axis=0), axis=1).max() < 0.1  # no jump at the seam
 
 
 def test_track_command_writes_report_and_motion(tmp_path, capsys):

@@ -26,11 +26,10 @@ The main job end to end, on a fresh machine with no data, as a headset user sees
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
-from ..atomic import write_text
+from ..atomic import write_json
 from ..demo import DEMO_CLIP, ground_truth, headset_log
 from ..features import TrackerSignals, load_tracker_log, save_tracker_log
 from ..ik import IK_METHODS
@@ -153,6 +152,6 @@ def run_command(args: argparse.Namespace) -> int:
         summary["video"] = {"path": str(result.video), "frames": result.num_frames, "render_fps": result.render_fps}
         print(f"video -> {result.video} ({result.num_frames} frames, rendered at {result.render_fps:.0f} frames/s), "
               f"contact sheet -> {result.contact_sheet}")
-    write_text(out / "summary.json", json.dumps(summary, indent=2, default=float))
+    write_json(out / "summary.json", summary)
     print(f"summary -> {out / 'summary.json'}")
     return 0

@@ -9,14 +9,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import math
 from pathlib import Path
 
-import numpy as np
 
 from .. import evaluate
-from ..atomic import write_text
+from ..atomic import write_json, write_text
 from ..evaluate import (BASELINES, CleanedPredictor, MotionPredictor, Plausibility, compare, content_report,
                         evenly_spaced, fit_baselines, ground_truth_row, ik_comparison, load_motions, motion_files,
                         report)
@@ -111,19 +108,6 @@ def _predictors(args: argparse.Namespace) -> tuple[dict[str, MotionPredictor], i
     return predictors, num_inputs
 
 
-def json_safe(value):
-    """``value`` (nested dicts, lists and tuples) with NaN and inf as None and numpy scalars as Python numbers."""
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
-
-
 def run_command(args: argparse.Namespace) -> int:
     motions = evenly_spaced(load_motions(motion_files(args.data, args.split)), args.max_sequences)
     predictors, num_inputs = _predictors(args)
@@ -151,7 +135,7 @@ def run_command(args: argparse.Namespace) -> int:
             for r in res:
                 dataclasses.replace(r.prediction, source=f"{name} prediction of {r.name} (ik={args.ik})").save(folder / f"{r.name}.npz")
     if args.json is not None:
-        write_text(args.json, json.dumps(json_safe(out), indent=2) + "\n")
+        write_json(args.json, out)
     if args.table is not None:
         write_text(args.table, text)
     print(text, end="")

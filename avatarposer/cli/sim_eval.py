@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 from pathlib import Path
 
@@ -14,7 +13,7 @@ from sim_eval.metrics import DYNAMIC_KEYS, KINEMATIC_KEYS, PlausibilityReport, e
 from sim_eval.replay import load_motion
 from sim_eval.thresholds import Thresholds
 
-from ..atomic import atomic_path, write_text
+from ..atomic import atomic_path, write_json
 
 _CURVES = (("ground_height", "lowest point [m]"), ("foot_slide", "contact foot speed [m/s]"),
            ("jerk", "joint jerk [m/s^3]"), ("self_depth", "self-penetration [m]"),
@@ -47,16 +46,6 @@ def summarize(reports: list[PlausibilityReport], frames: list[int]) -> dict[str,
         else:
             out[key] = float(np.average(values[ok], weights=weights[ok]))
     return out
-
-
-def _json_ready(value):
-    if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _table(pred: dict[str, float], ref: dict[str, float] | None) -> str:
@@ -124,6 +113,6 @@ def run_command(args: argparse.Namespace) -> int:
                            for p, m, r in zip(args.motions, preds, pred_reports)],
                "references": [{"path": str(p), "frames": m.num_frames, "fps": m.fps, "metrics": r.scalars}
                               for p, m, r in zip(args.reference, refs, ref_reports)]}
-        write_text(args.json, json.dumps(_json_ready(doc), indent=2) + "\n")
+        write_json(args.json, doc)
         print(f"wrote {args.json}")
     return 0

@@ -11,7 +11,6 @@ See docs/tracking.md.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 
@@ -25,6 +24,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--residual-force", action="store_true",
                         help="help the pelvis with a residual-force spring (reported in body weights)")
     parser.add_argument("--blend", type=float, default=0.5, help="cross-fade between stitched motions [s] (0.5)")
+    parser.add_argument("--stitch-search", type=float, default=1.0,
+                        help="search this long [s] at each end of a seam for the best-matching cut (1.0; 0: cut at the ends)")
     parser.add_argument("--seconds", type=float, help="track only the first SECONDS of the (stitched) motion")
     parser.add_argument("--seed", type=int, default=0, help="planner noise seed (0)")
     parser.add_argument("--samples", type=int, default=32, help="MPPI rollouts per replan (32)")
@@ -41,20 +42,20 @@ def run_command(args: argparse.Namespace) -> int:
     if args.video is not None:
         from sim_eval import render  # picks a headless GL backend before MuJoCo is imported
 
-    from avatarposer.atomic import write_text
+    from avatarposer.atomic import write_json
     from sim_eval.mpc import MPPIConfig
     from sim_eval.replay import load_motion
     from sim_eval.tracking import TrackingConfig, stitch_motions, track_motion
 
     motions = [load_motion(p) for p in args.motions]
-    motion = stitch_motions(motions, args.blend) if len(motions) > 1 else motions[0]
+    motion = stitch_motions(motions, args.blend, args.stitch_search) if len(motions) > 1 else motions[0]
     if args.seconds is not None:
         motion = motion.slice(0, int(round(args.seconds * motion.fps)) + 1)
     config = TrackingConfig(mppi=MPPIConfig(num_samples=args.samples, horizon=args.horizon), seed=args.seed,
                             nthread=args.threads)
     result = track_motion(motion, residual_force=args.residual_force, config=config)
     report = {"motions": [str(p) for p in args.motions], **result.report()}
-    write_text(args.json, json.dumps(report, indent=2) + "\n")
+    write_json(args.json, report)
     print(result.summary())
     print(f"wrote {args.json}")
     simulated = result.simulated_motion()
