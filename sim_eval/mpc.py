@@ -64,7 +64,7 @@ class MPPIConfig:
         iterations: planner iterations per replan.
     """
 
-    num_samples: int = 32
+    num_samples: int = 48
     horizon: float = 0.5
     num_knots: int = 4
     noise: float = 0.05

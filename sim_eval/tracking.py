@@ -22,7 +22,7 @@ collide with the floor only: mocap limbs pass through the humanoid's capsules
 Plain servos (``u = 0``) fall within about 1.3 s of a walk.
 
 Planner (:class:`sim_eval.mpc.MPPIPlanner`): MPPI over ``u`` as a linear spline
-of 4 knots over a 0.5 s horizon, 32 rollouts, replanning at 30 Hz, rollouts on
+of 4 knots over a 0.5 s horizon, 48 rollouts, replanning at 30 Hz, rollouts on
 the plant's own model and timestep. Noise per actuator: ``config.mppi.noise``
 (0.05 rad) times ``NOISE_SCALE`` of its joint group.
 
@@ -91,12 +91,9 @@ NOISE_SCALE: dict[str, float] = {
     "neck": 0.2, "head": 0.2,
 }
 KEY_JOINTS: tuple[int, ...] = (0, 4, 5, 7, 8, 10, 11, 20, 21)  # pelvis, knees, ankles, toes, wrists (SMPL)
-FOOT_JOINTS: tuple[int, ...] = (7, 8, 10, 11)  # ankles and toes (SMPL)
-PLANTED_HEIGHT = 0.02  # [m] a reference foot joint this close to its lowest height ...
-PLANTED_SPEED = 0.3  # [m/s] ... moving horizontally slower than this is planted (a footstep to hit)
 COST_WEIGHTS: dict[str, float] = {
-    "mean_position": 100.0, "key_position": 30.0, "root_orientation": 3.0, "mean_velocity": 30.0, "key_velocity": 3.0,
-    "joint_velocity": 0.001, "control": 1.0, "fall": 1000.0, "footstep": 0.0,
+    "mean_position": 300.0, "key_position": 30.0, "root_orientation": 3.0, "mean_velocity": 30.0, "key_velocity": 3.0,
+    "joint_velocity": 0.001, "control": 1.0, "fall": 1000.0,
 }
 SMOOTH_ABS_M = 0.01  # [m] (and m/s) smoothing of the smooth-abs norms
 FALL_PENALTY_HEIGHT = 0.6  # pelvis height over its target height below which a rollout pays COST_WEIGHTS["fall"]
@@ -271,7 +268,6 @@ class _Reference:
         self.joints = np.concatenate([joints, np.repeat(joints[-1:], pad, 0)])  # (F + pad, 22, 3)
         quat = Rotation.from_matrix(rots[:, 0]).as_quat(scalar_first=True)
         self.root_quat = np.concatenate([quat, np.repeat(quat[-1:], pad, 0)])
-        self.planted = planted_feet(self.joints, FRAME_HZ)  # (F + pad, 4) the reference's stance feet
         # Servo targets per step s (time s * dt): reference angle, linear between frames, plus velocity feed-forward.
         n_steps = (self.num_frames - 1) * self.steps_per_frame + 1 + pad_steps
         f = np.minimum(np.arange(n_steps) / self.steps_per_frame, self.num_frames - 1)
@@ -285,17 +281,6 @@ class _Reference:
         self.ctrl = (q + kd_ratio * v)[:, hinge]  # (n_steps, nu) in actuator order
         root = np.concatenate([qpos[:, :7], np.repeat(qpos[-1:, :7], pad, 0)])
         self.mocap = root[np.minimum(np.arange(n_steps) // self.steps_per_frame, len(root) - 1)]
-
-
-def planted_feet(joints: np.ndarray, fps: float) -> np.ndarray:
-    """(F, 4) bool: ``FOOT_JOINTS`` of (F, 22, 3) world ``joints`` [m] that stand on the floor.
-
-    A foot joint is planted while it is within ``PLANTED_HEIGHT`` of its lowest height in the clip
-    and moves horizontally slower than ``PLANTED_SPEED``.
-    """
-    feet = joints[:, FOOT_JOINTS]
-    speed = np.linalg.norm(np.gradient(feet[..., :2], 1.0 / fps, axis=0), axis=-1) if len(feet) > 1 else 0 * feet[..., 0]
-    return (feet[..., 2] < feet[..., 2].min(0) + PLANTED_HEIGHT) & (speed < PLANTED_SPEED)
 
 
 def fit_hinge_angles(rotations: Rotation, lo: np.ndarray, hi: np.ndarray, iterations: int = 20) -> np.ndarray:
@@ -365,7 +350,6 @@ def _rollout_costs(sensors: np.ndarray, states: np.ndarray, offsets: np.ndarray,
     w = COST_WEIGHTS
     cost = w["mean_position"] * _smooth_abs(mean)
     cost = cost + w["key_position"] * _smooth_abs(err[:, :, KEY_JOINTS] - mean[:, :, None]).sum(-1)
-    cost = cost + w["footstep"] * (_smooth_abs(err[:, :, FOOT_JOINTS]) * ref.planted[k][None]).sum(-1)
     dot = np.abs((sensors[:, j, 66:70] * ref.root_quat[k][None]).sum(-1))
     cost = cost + w["root_orientation"] * 2 * np.arccos(np.clip(dot, 0.0, 1.0))
     vel = np.diff(err, axis=1, prepend=err[:, :1]) * FRAME_HZ

@@ -15,6 +15,8 @@ from pathlib import Path
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
+    from sim_eval.mpc import MPPIConfig
+
     parser.description = __doc__.split("\n\n")[1].replace("\n", " ")
     parser.add_argument("motions", type=Path, nargs="+", metavar="MOTION", help="motion .npz file(s); several are "
                         "stitched in sequence")
@@ -28,8 +30,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="search this long [s] at each end of a seam for the best-matching cut (1.0; 0: cut at the ends)")
     parser.add_argument("--seconds", type=float, help="track only the first SECONDS of the (stitched) motion")
     parser.add_argument("--seed", type=int, default=0, help="planner noise seed (0)")
-    parser.add_argument("--samples", type=int, default=32, help="MPPI rollouts per replan (32)")
-    parser.add_argument("--horizon", type=float, default=0.5, help="MPPI horizon [s] (0.5)")
+    planner = MPPIConfig()
+    parser.add_argument("--samples", type=int, default=planner.num_samples,
+                        help=f"MPPI rollouts per replan ({planner.num_samples})")
+    parser.add_argument("--horizon", type=float, default=planner.horizon, help=f"MPPI horizon [s] ({planner.horizon:g})")
     parser.add_argument("--threads", type=int, default=0, help="rollout threads (0: the calling thread)")
 
 
