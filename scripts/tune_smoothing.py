@@ -12,7 +12,6 @@ import argparse
 import itertools
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from avatarposer.features import TrackerSignals
