@@ -92,8 +92,8 @@ NOISE_SCALE: dict[str, float] = {
 }
 KEY_JOINTS: tuple[int, ...] = (0, 4, 5, 7, 8, 10, 11, 20, 21)  # pelvis, knees, ankles, toes, wrists (SMPL)
 COST_WEIGHTS: dict[str, float] = {
-    "mean_position": 300.0, "key_position": 30.0, "root_orientation": 3.0, "mean_velocity": 30.0, "key_velocity": 3.0,
-    "joint_velocity": 0.001, "control": 1.0, "fall": 1000.0,
+    "mean_position": 300.0, "key_position": 30.0, "root_orientation": 3.0,
+    "mean_velocity": 30.0, "key_velocity": 3.0, "joint_velocity": 0.001, "control": 1.0, "fall": 1000.0,
 }
 SMOOTH_ABS_M = 0.01  # [m] (and m/s) smoothing of the smooth-abs norms
 FALL_PENALTY_HEIGHT = 0.6  # pelvis height over its target height below which a rollout pays COST_WEIGHTS["fall"]
