@@ -46,6 +46,8 @@ import mujoco
 import numpy as np
 from mujoco import rollout as _rollout
 
+from ._config import check_fields
+
 STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS  # time, qpos, qvel, act, plugin state
 
 
@@ -74,9 +76,7 @@ class MPPIConfig:
     iterations: int = 1
 
     def __post_init__(self):
-        for f in dataclasses.fields(self):
-            if not getattr(self, f.name) > 0:
-                raise ValueError(f"MPPIConfig.{f.name} must be positive, got {getattr(self, f.name)}")
+        check_fields(self, strict=True)
         if self.num_samples < 2 or self.num_knots < 2:
             raise ValueError(f"MPPIConfig needs num_samples >= 2 and num_knots >= 2, got {self.num_samples} "
                              f"and {self.num_knots}")

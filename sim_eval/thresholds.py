@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import dataclasses
 
+from ._config import check_fields
+
 
 @dataclasses.dataclass(frozen=True)
 class Thresholds:
@@ -73,7 +75,4 @@ class Thresholds:
     free_fall: float = 0.5
 
     def __post_init__(self):
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if not value >= 0:
-                raise ValueError(f"Thresholds.{f.name} must be >= 0, got {value}")
+        check_fields(self, strict=False)

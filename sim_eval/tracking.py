@@ -69,6 +69,7 @@ from avatarposer.motion import Motion
 from avatarposer.skeleton import JOINT_NAMES
 from avatarposer.splines import slerp
 from sim_eval.export import qpos_velocity
+from sim_eval._config import check_fields
 from sim_eval.mpc import STATE_SPEC, BatchRollout, MPPIConfig, MPPIPlanner, interpolate_knots
 from sim_eval.replay import check_motion, motion_to_qpos, qpos_to_motion
 
@@ -128,11 +129,7 @@ class TrackingConfig:
     nthread: int = 0
 
     def __post_init__(self):
-        for f in dataclasses.fields(self):
-            if f.name in ("mppi", "seed", "nthread"):
-                continue
-            if not getattr(self, f.name) > 0:
-                raise ValueError(f"TrackingConfig.{f.name} must be positive, got {getattr(self, f.name)}")
+        check_fields(self, strict=True, skip=("mppi", "seed", "nthread"))
         if self.nthread < 0:
             raise ValueError(f"TrackingConfig.nthread must be >= 0, got {self.nthread}")
         if not isinstance(self.mppi, MPPIConfig):
