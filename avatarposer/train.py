@@ -14,8 +14,8 @@ One page, top to bottom: a config, the data in memory, the loss, the loop.
 * Devices (``--device auto|cpu|cuda|mps``, :func:`~avatarposer.model.resolve_device`):
   the data stay on the CPU, where windows are sampled and augmented (``augment.py``
   is CPU code, and the windows of a seed are then the same on every device); each
-  batch moves to the device. The network runs under bfloat16 autocast on the CPU
-  and on CUDA GPUs with bf16, in float32 elsewhere (MPS).
+  batch moves to the device. The network runs under bfloat16 autocast on CPUs with native bf16
+  (AVX512-BF16, AMX) and on CUDA GPUs with bf16, in float32 elsewhere (AVX2 CPUs, MPS).
 * Several processes (``torchrun --nproc_per_node N -m avatarposer train ...``):
   DistributedDataParallel, one process per GPU (NCCL) or CPU process (gloo).
   ``batch_size`` is per process: a step trains on ``batch_size x N`` windows
@@ -99,7 +99,7 @@ class TrainConfig:
     checkpoint_minutes: float = 5.0
     log_every: int = 10                 # steps between log rows
     val_windows: int = 256              # test windows for val_loss at each checkpoint (0 = none)
-    bf16: bool = True                   # bfloat16 autocast of the network (matmuls; fast on CPUs with AMX)
+    bf16: bool = True                   # bfloat16 autocast where the hardware has it (train.autocast)
     augment: bool = False               # training-time augmentation (avatarposer/augment.py; default model: on)
 
     def __post_init__(self):
@@ -263,10 +263,24 @@ class _Poses(nn.Module):
         return (*self.network(features), None)
 
 
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU runs bfloat16 matmuls natively (AVX512-BF16 or AMX, as oneDNN reports).
+
+    Without them (AVX2 machines, for example), bf16 autocast is emulated: about 11x slower than
+    float32 for the faithful network's encoder, measured on a 2-core AMD EPYC.
+    """
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
 def autocast(device: torch.device, bf16: bool = True) -> contextlib.AbstractContextManager:
-    """bfloat16 autocast on ``device`` where it is supported and fast: the CPU, and CUDA GPUs with bf16
-    (Ampere and newer). Elsewhere (MPS, meta) nothing: float32."""
-    if bf16 and (device.type == "cpu" or (device.type == "cuda" and torch.cuda.is_bf16_supported())):
+    """bfloat16 autocast on ``device`` where it is supported and fast: CPUs with native bf16
+    (:func:`cpu_has_fast_bf16`), and CUDA GPUs with bf16 (Ampere and newer). Elsewhere (other CPUs,
+    MPS, meta) nothing: float32."""
+    fast = cpu_has_fast_bf16() if device.type == "cpu" else device.type == "cuda" and torch.cuda.is_bf16_supported()
+    if bf16 and fast:
         return torch.autocast(device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 

@@ -124,3 +124,12 @@ def test_training_runs_on_the_device(tmp_path, device):
         ckpt = train(TrainConfig.for_model(name, data=str(tmp_path), out=str(tmp_path / name), iters=2,
                                            batch_size=2, window=30, log_every=1, val_windows=2, device=device))
         assert torch.load(ckpt, map_location="cpu", weights_only=True)["step"] == 2
+
+
+def test_autocast_uses_bf16_on_the_cpu_only_where_it_is_native():
+    from avatarposer.train import autocast, cpu_has_fast_bf16
+    with autocast(torch.device("cpu"), bf16=True):
+        dtype = (torch.ones(2, 2) @ torch.ones(2, 2)).dtype
+    assert dtype == (torch.bfloat16 if cpu_has_fast_bf16() else torch.float32)
+    with autocast(torch.device("cpu"), bf16=False):
+        assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.float32
