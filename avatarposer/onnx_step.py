@@ -178,7 +178,10 @@ def _quantize_int8(graph: bytes) -> bytes:
         level = logger.level
         logger.setLevel(logging.ERROR)  # quantize_dynamic suggests shape pre-processing; the shapes are static
         try:
-            quantize_dynamic(src, dst, weight_type=QuantType.QInt8, per_channel=True, nodes_to_quantize=nodes)
+            # reduce_range: 7-bit weights. On CPUs without VNNI (AVX2, AVX-512 before VNNI) onnxruntime's u8 x s8
+            # products saturate with full-range weights: the pose error of a random test network was 1.5, not < 0.3.
+            quantize_dynamic(src, dst, weight_type=QuantType.QInt8, per_channel=True, reduce_range=True,
+                             nodes_to_quantize=nodes)
         finally:
             logger.setLevel(level)
         return dst.read_bytes()

@@ -546,5 +546,6 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
     if master:
         board.close()
     if world > 1:
+        dist.barrier()  # leave together: a rank that tore gloo down while rank 0 still saved aborted at exit (-6)
         dist.destroy_process_group()
     return ckpt_path

@@ -322,14 +322,17 @@ def _kinematic_metrics(model: mujoco.MjModel, traj: Trajectory, fps: float, th: 
 _SUM_WEIGHT = 1e4  # [m] weight of the force-sum rows in the torque stage of ground_support
 
 
-def root_wrench(model: mujoco.MjModel, qpos: np.ndarray, fps: float) -> np.ndarray:
-    """(T, 6) root generalised force ``qfrc_inverse[0:6]`` the motion needs, without any contact.
+def inverse_dynamics(model: mujoco.MjModel, qpos: np.ndarray, fps: float) -> np.ndarray:
+    """(T, nv) generalised forces ``qfrc_inverse`` that (T, nq) ``qpos`` at ``fps`` needs, without any contact.
 
-    Force [N] in the world frame, torque [N m] about the pelvis in the pelvis
-    frame (MuJoCo's free-joint dofs). Rows 0 and T-1 (no acceleration) are NaN.
+    ``mj_inverse`` with constraints off and ``invdiscrete`` on ``model`` (ball or hinge humanoid),
+    velocities from ``mj_differentiatePos`` and accelerations by finite differences
+    (semi-implicit Euler: ``v_i = (q_i - q_{i-1}) / h``, ``a_i = (v_{i+1} - v_i) / h``). The free
+    joint's rows are the root wrench (force [N] in the world frame, torque [N m] in the pelvis
+    frame); the rest are joint torques [N m]. Rows 0 and T-1 (no acceleration) are NaN.
     """
     t = len(qpos)
-    out = np.full((t, 6), np.nan)
+    out = np.full((t, model.nv), np.nan)
     if t < 3:
         return out
     m = copy.deepcopy(model)
@@ -341,13 +344,22 @@ def root_wrench(model: mujoco.MjModel, qpos: np.ndarray, fps: float) -> np.ndarr
     for i in range(t - 1):
         mujoco.mj_differentiatePos(m, vel[i], 1.0 / fps, qpos[i], qpos[i + 1])
     acc = np.diff(vel, axis=0) * fps
-    for i in range(1, t - 1):  # semi-implicit Euler: v_i = (q_i - q_{i-1}) / h, a_i = (v_{i+1} - v_i) / h
+    for i in range(1, t - 1):
         d.qpos[:] = qpos[i]
         d.qvel[:] = vel[i - 1]
         d.qacc[:] = acc[i - 1]
         mujoco.mj_inverse(m, d)
-        out[i] = d.qfrc_inverse[:6]
+        out[i] = d.qfrc_inverse
     return out
+
+
+def root_wrench(model: mujoco.MjModel, qpos: np.ndarray, fps: float) -> np.ndarray:
+    """(T, 6) root generalised force the motion needs without any contact: :func:`inverse_dynamics` rows 0-5.
+
+    Force [N] in the world frame, torque [N m] about the pelvis in the pelvis
+    frame (MuJoCo's free-joint dofs). Rows 0 and T-1 (no acceleration) are NaN.
+    """
+    return inverse_dynamics(model, qpos, fps)[:, :6]
 
 
 def ground_support(wrench: np.ndarray, root_pos: np.ndarray, root_mat: np.ndarray, points: np.ndarray,

@@ -18,8 +18,13 @@ angles leave the hinge ranges are refitted inside them by
 :func:`fit_hinge_angles`) with a velocity feed-forward (clipped at
 ``MAX_FEEDFORWARD_RAD_S``), plus the planner's offset ``u``. The body geoms
 collide with the floor only: mocap limbs pass through the humanoid's capsules
-(hands through the torso, knee past knee), and those contacts trip it.
-Plain servos (``u = 0``) fall within about 1.3 s of a walk.
+(hands through the torso, knee past knee), and those contacts trip it. The
+floor contact is stiffer than MuJoCo's default (``CONTACT_SOLREF``, 10 ms
+rather than 20 ms): with the default, heels sank 12 mm at heel strike.
+Plain servos (``u = 0``) fall within about 1.3 s of a walk. With
+``torque_feedforward`` the servo targets also carry :func:`support_torques`
+(the reference's inverse dynamics with the ground holding the body up through
+its stance feet) as offsets ``tau / kp``.
 
 Planner (:class:`sim_eval.mpc.MPPIPlanner`): MPPI over ``u`` as a linear spline
 of 4 knots over a 0.5 s horizon, 48 rollouts, replanning at 30 Hz, rollouts on
@@ -68,21 +73,30 @@ from avatarposer.heading import facing_rotations_np
 from avatarposer.motion import Motion
 from avatarposer.skeleton import JOINT_NAMES
 from avatarposer.splines import slerp
+from scipy.ndimage import gaussian_filter1d
+
 from sim_eval.export import qpos_velocity
+from sim_eval.metrics import geom_lowest_points, inverse_dynamics
+from sim_eval.thresholds import Thresholds
 from sim_eval._config import check_fields
 from sim_eval.mpc import STATE_SPEC, BatchRollout, MPPIConfig, MPPIPlanner, interpolate_knots
 from sim_eval.replay import check_motion, motion_to_qpos, qpos_to_motion
 
 FRAME_HZ = 60.0  # rate of the cost, the recorded simulation and the fall check [Hz]
-# Servo stiffness [N m/rad] of the mjcf.DEFAULT_MASS_KG humanoid, stiffest where the body's weight is carried
-# (half the stable-PD gains of the ball-joint tracker before; stiffer servos tracked worse on the Bandai walks).
+# Servo stiffness [N m/rad] of the mjcf.DEFAULT_MASS_KG humanoid, stiffest where the body's weight is carried.
+# 1.5x the gains of the first MPPI tracker, together with CONTACT_SOLREF (docs/tracking.md: 4 of 10 runs met
+# the bar against 1 of 6; the stance legs sagged less).
 JOINT_KP: dict[str, float] = {
-    "left_hip": 800.0, "right_hip": 800.0, "spine1": 1000.0, "left_knee": 600.0, "right_knee": 600.0,
-    "spine2": 1000.0, "left_ankle": 1500.0, "right_ankle": 1500.0, "spine3": 800.0, "left_foot": 300.0,
-    "right_foot": 300.0, "neck": 200.0, "left_collar": 300.0, "right_collar": 300.0, "head": 100.0,
-    "left_shoulder": 300.0, "right_shoulder": 300.0, "left_elbow": 150.0, "right_elbow": 150.0,
-    "left_wrist": 50.0, "right_wrist": 50.0,
+    "left_hip": 1200.0, "right_hip": 1200.0, "spine1": 1500.0, "left_knee": 900.0, "right_knee": 900.0,
+    "spine2": 1500.0, "left_ankle": 2250.0, "right_ankle": 2250.0, "spine3": 1200.0, "left_foot": 450.0,
+    "right_foot": 450.0, "neck": 300.0, "left_collar": 450.0, "right_collar": 450.0, "head": 150.0,
+    "left_shoulder": 450.0, "right_shoulder": 450.0, "left_elbow": 225.0, "right_elbow": 225.0,
+    "left_wrist": 75.0, "right_wrist": 75.0,
 }
+# Floor contact of the body geoms: MuJoCo solref (time constant [s], damping ratio). MuJoCo's default 0.02 s
+# let a heel sink 12 mm at heel strike (2 body weights); 0.01 s is 4x stiffer. (0.005 s sank 1-2 mm but
+# tracked worse: 2 of 11 runs met the bar.)
+CONTACT_SOLREF = (0.01, 1.0)
 # Planner noise per joint group, times MPPIConfig.noise: the legs carry the body, the head matters least.
 NOISE_SCALE: dict[str, float] = {
     "left_hip": 1.0, "right_hip": 1.0, "left_knee": 1.0, "right_knee": 1.0, "left_ankle": 1.0, "right_ankle": 1.0,
@@ -98,6 +112,7 @@ COST_WEIGHTS: dict[str, float] = {
 }
 SMOOTH_ABS_M = 0.01  # [m] (and m/s) smoothing of the smooth-abs norms
 FALL_PENALTY_HEIGHT = 0.6  # pelvis height over its target height below which a rollout pays COST_WEIGHTS["fall"]
+MAX_TORQUE_OFFSET_RAD = 0.3  # [rad] clip of the torque feed-forward, as a servo-target offset tau / kp
 MAX_FEEDFORWARD_RAD_S = 20.0  # [rad/s] clip of the servos' velocity feed-forward (fitted hinge angles can jump)
 _ROOT_TARGET = "root_target"  # mocap body of the residual force
 
@@ -116,6 +131,9 @@ class TrackingConfig:
         mppi: planner settings.
         seed: seed of the planner's noise.
         nthread: rollout threads (0: the calling thread).
+        torque_feedforward: add the reference's support torques to the servo targets
+            (:func:`support_torques`, as offsets ``tau / kp``). Off by default: it holds a stance up
+            (a crouch sags 0.9 mm instead of 4.3) but tracked no more walks (docs/tracking.md).
     """
 
     kd_ratio: float = 0.1
@@ -127,9 +145,10 @@ class TrackingConfig:
     mppi: MPPIConfig = MPPIConfig()
     seed: int = 0
     nthread: int = 0
+    torque_feedforward: bool = False
 
     def __post_init__(self):
-        check_fields(self, strict=True, skip=("mppi", "seed", "nthread"))
+        check_fields(self, strict=True, skip=("mppi", "seed", "nthread", "torque_feedforward"))
         if self.nthread < 0:
             raise ValueError(f"TrackingConfig.nthread must be >= 0, got {self.nthread}")
         if not isinstance(self.mppi, MPPIConfig):
@@ -213,7 +232,7 @@ def build_plant(motion: Motion, config: TrackingConfig, residual_force: bool) ->
     """The hinge humanoid of ``motion``'s skeleton with the servos, sensors (and weld) of the tracker.
 
     Sensors: ``framepos`` of the 22 joint bodies (SMPL order), then ``framequat`` of the pelvis.
-    The body geoms collide with the floor only (no self-collision).
+    The body geoms collide with the floor only (no self-collision), with ``CONTACT_SOLREF``.
     """
     spec = mjcf.build_humanoid(motion.skeleton, joint_type="hinge", actuators=True,
                                gains=mjcf.humanoid.ActuatorGains(force_limit=config.torque_limit))
@@ -234,6 +253,7 @@ def build_plant(motion: Motion, config: TrackingConfig, residual_force: bool) ->
     floor = model.geom(mjcf.FLOOR_GEOM).id
     model.geom_contype[:], model.geom_conaffinity[:] = 2, 1
     model.geom_contype[floor], model.geom_conaffinity[floor] = 1, 2
+    model.geom_solref[:] = CONTACT_SOLREF
     mass = float(model.body_subtreemass[1])
     for a in range(model.nu):
         joint = model.actuator(a).name[:-2]
@@ -246,7 +266,8 @@ def build_plant(motion: Motion, config: TrackingConfig, residual_force: bool) ->
 class _Reference:
     """The motion's targets on the plant: per physics step (servo targets) and per frame (cost, fall check)."""
 
-    def __init__(self, motion: Motion, model: mujoco.MjModel, kd_ratio: float, pad_steps: int):
+    def __init__(self, motion: Motion, model: mujoco.MjModel, kd_ratio: float, pad_steps: int,
+                 torque_feedforward: bool = False):
         dt = model.opt.timestep
         self.steps_per_frame = int(round(1.0 / (FRAME_HZ * dt)))
         if abs(self.steps_per_frame * dt * FRAME_HZ - 1) > 1e-6:
@@ -272,12 +293,58 @@ class _Reference:
         w = (f - i0)[:, None]
         i1 = np.minimum(i0 + 1, self.num_frames - 1)
         q = qpos[i0, 7:] * (1 - w) + qpos[i1, 7:] * w
+        if torque_feedforward and self.num_frames > 2:
+            kp = np.empty(model.nu)
+            kp[model.jnt_qposadr[model.actuator_trnid[:, 0]] - 7] = model.actuator_gainprm[:, 0]
+            offset = np.clip(support_torques(model, qpos, FRAME_HZ) / kp, -MAX_TORQUE_OFFSET_RAD, MAX_TORQUE_OFFSET_RAD)
+            q = q + offset[i0] * (1 - w) + offset[i1] * w
         v = np.clip(qvel[np.minimum(i0, self.num_frames - 1), 6:], -MAX_FEEDFORWARD_RAD_S, MAX_FEEDFORWARD_RAD_S)
         self.step_qvel = v
         hinge = model.jnt_qposadr[model.actuator_trnid[:, 0]] - 7  # actuator a drives hinge (qpos index) 7 + hinge[a]
         self.ctrl = (q + kd_ratio * v)[:, hinge]  # (n_steps, nu) in actuator order
         root = np.concatenate([qpos[:, :7], np.repeat(qpos[-1:, :7], pad, 0)])
         self.mocap = root[np.minimum(np.arange(n_steps) // self.steps_per_frame, len(root) - 1)]
+
+
+def support_torques(model: mujoco.MjModel, qpos: np.ndarray, fps: float) -> np.ndarray:
+    """(T, nv - 6) joint torques [N m] that (T, nq) hinge ``qpos`` at ``fps`` needs with the ground holding it up.
+
+    :func:`sim_eval.metrics.inverse_dynamics` gives the torques with the root wrench supplied from
+    nowhere. The ground supplies the root's force instead, through the reference's feet: the foot
+    geoms whose lowest points are under ``Thresholds.support_height`` (the metrics' own), the force
+    split between the two feet in inverse proportion to their horizontal distance from the centre of mass (and evenly between a
+    foot's heel and toe). Each share ``f`` at point ``p`` is taken off the torques, ``tau -= J_p^T f``,
+    so the stance leg pushes the body up while the swing leg and upper body only carry themselves.
+    In flight nothing is taken off. Smoothed over time (Gaussian, 1 frame) against capture noise.
+    """
+    support_height = Thresholds().support_height
+    qfrc = inverse_dynamics(model, qpos, fps)
+    qfrc[0], qfrc[-1] = qfrc[1], qfrc[-2]
+    data = mujoco.MjData(model)
+    feet = np.array([model.geom(name).id for name in mjcf.humanoid.FOOT_GEOMS])  # left/right heel, left/right toe
+    side = np.array([0, 1, 0, 1])
+    jacp = np.zeros((3, model.nv))
+    tau = qfrc.copy()
+    for t in range(len(qpos)):
+        data.qpos[:] = qpos[t]
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        low = geom_lowest_points(model, data.geom_xpos, data.geom_xmat.reshape(-1, 3, 3), feet)
+        down = low[:, 2] < support_height
+        if not down.any():
+            continue
+        com = data.subtree_com[1]
+        sides = np.unique(side[down])
+        dist = np.array([np.linalg.norm(low[down & (side == k), :2].mean(0) - com[:2]) for k in sides])
+        share = (1.0 / np.maximum(dist, 1e-3)) / (1.0 / np.maximum(dist, 1e-3)).sum()
+        force = qfrc[t, :3].copy()
+        force[2] = max(force[2], 0.0)
+        for k, w in zip(sides, share):
+            points = np.flatnonzero(down & (side == k))
+            for g in points:
+                mujoco.mj_jac(model, data, jacp, None, low[g], model.geom_bodyid[feet[g]])
+                tau[t] -= jacp.T @ (force * w / len(points))
+    return gaussian_filter1d(tau[:, 6:], 1.0, axis=0)
 
 
 def fit_hinge_angles(rotations: Rotation, lo: np.ndarray, hi: np.ndarray, iterations: int = 20) -> np.ndarray:
@@ -383,7 +450,7 @@ def track_motion(motion: Motion, residual_force: bool = False, config: TrackingC
     dt = model.opt.timestep
     horizon = int(round(mp.horizon / dt))
     replan = int(round(1.0 / (mp.replan_hz * dt)))
-    ref = _Reference(motion, model, config.kd_ratio, horizon + replan)
+    ref = _Reference(motion, model, config.kd_ratio, horizon + replan, config.torque_feedforward)
     stride = ref.steps_per_frame
     if replan % stride:
         raise ValueError(f"replan_hz {mp.replan_hz:g} must divide {FRAME_HZ:g} Hz into whole frames")

@@ -85,8 +85,9 @@ def test_int8_quantizes_the_block_weights_only():
     got = _step_poses(OnnxStep(model, quantize="int8"), signals)
     error = np.abs(got - _torch_poses(model, signals)).max()
     # Random tiny weights quantise far worse than trained ones (shipped model: INT8_TOLERANCE);
-    # a broken cache or mask gives errors near 1.
-    assert 0 < error < 0.3
+    # a broken cache or mask gives errors near 1. 0.33 with 7-bit weights on an AVX2 CPU without
+    # VNNI; 1.5 there with full-range weights (saturation).
+    assert 0 < error < 0.5
     np.testing.assert_allclose(np.linalg.det(got), 1.0, atol=1e-5)  # still rotations
 
 

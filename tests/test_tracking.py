@@ -52,6 +52,38 @@ def test_holds_a_standing_pose_and_reports():
         assert isinstance(report[key], kind), key
     assert report["residual_force_bw"] == 0.0 and not result.residual_force_n.any()
     assert report["cpu_seconds"] > 0 and json.loads(json.dumps(report)) == report
+    # The floor contact (CONTACT_SOLREF, 10 ms) holds the standing soles 0.5 mm deep; MuJoCo's default 20 ms, 1.2 mm.
+    model = mjcf.compile_humanoid(_standing().skeleton, joint_type="hinge")
+    feet = [model.geom(name).id for name in mjcf.humanoid.FOOT_GEOMS]
+    pose = replay_kinematics(model, result.qpos[30:])
+    assert -geom_lowest_points(model, pose.geom_xpos, pose.geom_xmat, feet)[..., 2].min() < 0.0009
+
+
+def test_torque_feedforward_holds_a_crouch_up():
+    """Plain servos (no planner) on a knees-bent stance sag under the body's weight; the support torques
+    (inverse dynamics with the ground carrying the root force) hold it at the target height."""
+    import mujoco
+
+    crouch = _standing(seconds=1.0, fps=60.0)
+    crouch.poses[:, 4, 0] = crouch.poses[:, 5, 0] = 0.5  # knees
+    crouch.poses[:, 1, 0] = crouch.poses[:, 2, 0] = -0.25  # hips
+    crouch.poses[:, 7, 0] = crouch.poses[:, 8, 0] = -0.25  # ankles
+    model = mjcf.compile_humanoid(crouch.skeleton)
+    pose = replay_kinematics(model, motion_to_qpos(crouch)[:1])
+    crouch.trans[:, 2] -= geom_lowest_points(model, pose.geom_xpos, pose.geom_xmat)[..., 2].min()
+    drop = {}
+    for feedforward in (False, True):
+        plant = tracking.build_plant(crouch, tracking.TrackingConfig(), residual_force=False)
+        ref = tracking._Reference(crouch, plant, 0.1, 10, torque_feedforward=feedforward)
+        data = mujoco.MjData(plant)
+        data.qpos[:] = ref.qpos[0]
+        for step in range(ref.num_frames * ref.steps_per_frame - 20):
+            data.ctrl[:] = ref.ctrl[step + 1]
+            mujoco.mj_step(plant, data)
+        drop[feedforward] = ref.joints[0, 0, 2] - data.xpos[1, 2]
+    assert drop[False] > 0.003 and abs(drop[True]) < 0.35 * drop[False]  # 4.3 mm and 0.9 mm (0.5 of it the contact)
+    torques = tracking.support_torques(plant, ref.qpos, 60.0)
+    assert torques.shape == (ref.num_frames, plant.nv - 6) and np.isfinite(torques).all()
 
 
 def test_floating_body_falls_without_residual_force_and_is_held_with_it():
@@ -144,7 +176,7 @@ def test_track_command_writes_report_and_motion(tmp_path, capsys):
     path = _standing(seconds=0.5).save(tmp_path / "stand.npz")
     report, sim = tmp_path / "r.json", tmp_path / "sim.npz"
     assert main(["track", str(path), str(path), "--blend", "0.1", "--seconds", "0.4", "--json", str(report),
-                 "--out", str(sim), "--samples", "4", "--horizon", "0.2"]) == 0
+                 "--out", str(sim), "--samples", "4", "--horizon", "0.2", "--torque-feedforward"]) == 0
     assert "tracked all 0.40 s" in capsys.readouterr().out
     values = json.loads(report.read_text())
     assert set(REPORT_KEYS) <= set(values) and values["fell"] is False and values["residual_force_bw"] == 0.0

@@ -35,6 +35,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help=f"MPPI rollouts per replan ({planner.num_samples})")
     parser.add_argument("--horizon", type=float, default=planner.horizon, help=f"MPPI horizon [s] ({planner.horizon:g})")
     parser.add_argument("--threads", type=int, default=0, help="rollout threads (0: the calling thread)")
+    parser.add_argument("--torque-feedforward", action="store_true",
+                        help="add the reference's support torques (inverse dynamics, the ground carrying the "
+                        "body through the stance feet) to the servo targets")
 
 
 def run_command(args: argparse.Namespace) -> int:
@@ -56,7 +59,7 @@ def run_command(args: argparse.Namespace) -> int:
     if args.seconds is not None:
         motion = motion.slice(0, int(round(args.seconds * motion.fps)) + 1)
     config = TrackingConfig(mppi=MPPIConfig(num_samples=args.samples, horizon=args.horizon), seed=args.seed,
-                            nthread=args.threads)
+                            nthread=args.threads, torque_feedforward=args.torque_feedforward)
     result = track_motion(motion, residual_force=args.residual_force, config=config)
     report = {"motions": [str(p) for p in args.motions], **result.report()}
     write_json(args.json, report)
