@@ -312,8 +312,8 @@ def support_torques(model: mujoco.MjModel, qpos: np.ndarray, fps: float) -> np.n
     :func:`sim_eval.metrics.inverse_dynamics` gives the torques with the root wrench supplied from
     nowhere. The ground supplies the root's force instead, through the reference's feet: the foot
     geoms whose lowest points are under ``Thresholds.support_height`` (the metrics' own), the force
-    split between the two feet in inverse proportion to their horizontal distance from the centre of mass (and evenly between a
-    foot's heel and toe). Each share ``f`` at point ``p`` is taken off the torques, ``tau -= J_p^T f``,
+    split between the two feet in inverse proportion to their horizontal distance from the centre
+    of mass (and evenly between a foot's heel and toe). Each share ``f`` at point ``p`` is taken off the torques, ``tau -= J_p^T f``,
     so the stance leg pushes the body up while the swing leg and upper body only carry themselves.
     In flight nothing is taken off. Smoothed over time (Gaussian, 1 frame) against capture noise.
     """
