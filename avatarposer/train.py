@@ -35,6 +35,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import functools
 import io
 import math
 import os
@@ -263,6 +264,7 @@ class _Poses(nn.Module):
         return (*self.network(features), None)
 
 
+@functools.cache
 def cpu_has_fast_bf16() -> bool:
     """Whether this CPU runs bfloat16 matmuls natively (AVX512-BF16 or AMX, as oneDNN reports).
 

@@ -293,14 +293,14 @@ class _Reference:
         w = (f - i0)[:, None]
         i1 = np.minimum(i0 + 1, self.num_frames - 1)
         q = qpos[i0, 7:] * (1 - w) + qpos[i1, 7:] * w
+        hinge = model.jnt_qposadr[model.actuator_trnid[:, 0]] - 7  # actuator a drives hinge (qpos index) 7 + hinge[a]
         if torque_feedforward and self.num_frames > 2:
             kp = np.empty(model.nu)
-            kp[model.jnt_qposadr[model.actuator_trnid[:, 0]] - 7] = model.actuator_gainprm[:, 0]
+            kp[hinge] = model.actuator_gainprm[:, 0]
             offset = np.clip(support_torques(model, qpos, FRAME_HZ) / kp, -MAX_TORQUE_OFFSET_RAD, MAX_TORQUE_OFFSET_RAD)
             q = q + offset[i0] * (1 - w) + offset[i1] * w
         v = np.clip(qvel[np.minimum(i0, self.num_frames - 1), 6:], -MAX_FEEDFORWARD_RAD_S, MAX_FEEDFORWARD_RAD_S)
         self.step_qvel = v
-        hinge = model.jnt_qposadr[model.actuator_trnid[:, 0]] - 7  # actuator a drives hinge (qpos index) 7 + hinge[a]
         self.ctrl = (q + kd_ratio * v)[:, hinge]  # (n_steps, nu) in actuator order
         root = np.concatenate([qpos[:, :7], np.repeat(qpos[-1:, :7], pad, 0)])
         self.mocap = root[np.minimum(np.arange(n_steps) // self.steps_per_frame, len(root) - 1)]
@@ -313,16 +313,16 @@ def support_torques(model: mujoco.MjModel, qpos: np.ndarray, fps: float) -> np.n
     nowhere. The ground supplies the root's force instead, through the reference's feet: the foot
     geoms whose lowest points are under ``Thresholds.support_height`` (the metrics' own), the force
     split between the two feet in inverse proportion to their horizontal distance from the centre
-    of mass (and evenly between a foot's heel and toe). Each share ``f`` at point ``p`` is taken off the torques, ``tau -= J_p^T f``,
-    so the stance leg pushes the body up while the swing leg and upper body only carry themselves.
+    of mass (and evenly between a foot's heel and toe). Each share ``f`` at point ``p`` is taken off
+    the torques, ``tau -= J_p^T f``, so the stance leg pushes the body up while the swing leg and upper body only carry themselves.
     In flight nothing is taken off. Smoothed over time (Gaussian, 1 frame) against capture noise.
     """
     support_height = Thresholds().support_height
     qfrc = inverse_dynamics(model, qpos, fps)
     qfrc[0], qfrc[-1] = qfrc[1], qfrc[-2]
     data = mujoco.MjData(model)
-    feet = np.array([model.geom(name).id for name in mjcf.humanoid.FOOT_GEOMS])  # left/right heel, left/right toe
-    side = np.array([0, 1, 0, 1])
+    feet = np.array([model.geom(name).id for name in mjcf.humanoid.FOOT_GEOMS])
+    side = np.array([name.startswith("right") for name in mjcf.humanoid.FOOT_GEOMS], dtype=int)  # 0 left, 1 right
     jacp = np.zeros((3, model.nv))
     tau = qfrc.copy()
     for t in range(len(qpos)):
@@ -336,7 +336,8 @@ def support_torques(model: mujoco.MjModel, qpos: np.ndarray, fps: float) -> np.n
         com = data.subtree_com[1]
         sides = np.unique(side[down])
         dist = np.array([np.linalg.norm(low[down & (side == k), :2].mean(0) - com[:2]) for k in sides])
-        share = (1.0 / np.maximum(dist, 1e-3)) / (1.0 / np.maximum(dist, 1e-3)).sum()
+        inverse = 1.0 / np.maximum(dist, 1e-3)
+        share = inverse / inverse.sum()
         force = qfrc[t, :3].copy()
         force[2] = max(force[2], 0.0)
         for k, w in zip(sides, share):
