@@ -61,18 +61,21 @@ class MPPIConfig:
         num_knots: spline knots over the horizon (linear interpolation).
         noise: standard deviation of the knot noise [rad], times the per-actuator scale.
         temperature: MPPI temperature in units of the sample costs' standard deviation.
-        decay: factor on the warm-started plan at each replan (keeps offsets from creeping).
-        replan_hz: replanning rate [Hz]; the plant runs the plan for ``1 / replan_hz`` s in between.
+        decay: factor on the warm-started plan at each replan (keeps offsets from creeping); 0.95 at
+            60 Hz is the 0.9 per 1/30 s of the first tracker.
+        replan_hz: replanning rate [Hz]; the plant runs the plan for ``1 / replan_hz`` s in between
+            (60: every frame of :mod:`sim_eval.tracking`; docs/tracking.md: 30 Hz with 48 rollouts fell
+            where 60 Hz with 32 tracked).
         iterations: planner iterations per replan.
     """
 
-    num_samples: int = 48
+    num_samples: int = 32
     horizon: float = 0.5
     num_knots: int = 4
     noise: float = 0.05
     temperature: float = 0.1
-    decay: float = 0.9
-    replan_hz: float = 30.0
+    decay: float = 0.95
+    replan_hz: float = 60.0
     iterations: int = 1
 
     def __post_init__(self):

@@ -27,7 +27,7 @@ Plain servos (``u = 0``) fall within about 1.3 s of a walk. With
 its stance feet) as offsets ``tau / kp``.
 
 Planner (:class:`sim_eval.mpc.MPPIPlanner`): MPPI over ``u`` as a linear spline
-of 4 knots over a 0.5 s horizon, 48 rollouts, replanning at 30 Hz, rollouts on
+of 4 knots over a 0.5 s horizon, 32 rollouts, replanning at 60 Hz (every frame), rollouts on
 the plant's own model and timestep. Noise per actuator: ``config.mppi.noise``
 (0.05 rad) times ``NOISE_SCALE`` of its joint group.
 
@@ -533,10 +533,12 @@ def stitch_motions(motions, blend_seconds: float = 0.5, search_seconds: float = 
     frames are the pair whose poses match best over the blend (:func:`_transition`): the same gait
     phase, so the cross-fade does not drag a foot between two stances. 0 cuts at the ends.
     Each next clip (resampled to the first clip's fps) is turned about the
-    vertical (world z) and moved horizontally so that its first frame has the
-    pelvis heading (:func:`avatarposer.heading.facing_rotations_np` of the pelvis
-    rotation) and the horizontal pelvis position of the previous clip
-    ``blend_seconds`` before its end; its heights are kept. The overlapping
+    vertical (world z) and moved horizontally onto the clip so far by the
+    point-cloud alignment of the overlapping frames (:func:`_planar_alignment`,
+    planted feet weighted, so the stance foot stays put through the cross-fade);
+    its heights are kept. Without overlap (``blend_seconds=0``) its first frame
+    takes the pelvis heading (:func:`avatarposer.heading.facing_rotations_np`) and
+    horizontal position of the previous clip's last frame. The overlapping
     ``round(blend_seconds * fps)`` frames are cross-faded with weights rising
     linearly from the previous clip to the next (positions linear, joint and root
     rotations by slerp). The result has the first clip's skeleton and fps, and, with
@@ -567,12 +569,17 @@ def stitch_motions(motions, blend_seconds: float = 0.5, search_seconds: float = 
         cut, begin = _transition(out, nxt, n, int(round(search_seconds * out.fps)))
         out, nxt = out.slice(0, cut + n), nxt.slice(begin, nxt.num_frames)
         start = out.num_frames - n
-        root_a = Rotation.from_rotvec(out.poses[start, 0]).as_matrix()
         root_b = Rotation.from_rotvec(nxt.poses[:, 0])
-        turn = facing_rotations_np(root_a[None])[0] @ facing_rotations_np(root_b[:1].as_matrix())[0].T
+        if n:
+            turn, shift = _planar_alignment(out.slice(start, out.num_frames), nxt.slice(0, n))
+        else:  # no overlap: the pelvis heading and position of the last frame
+            root_a = Rotation.from_rotvec(out.poses[start - 1, 0]).as_matrix()
+            turn = facing_rotations_np(root_a[None])[0] @ facing_rotations_np(root_b[:1].as_matrix())[0].T
+            shift = out.trans[start - 1, :2] + out.rest_joints[0, :2] - turn[:2, :2] @ (nxt.trans[0, :2]
+                                                                                         + nxt.rest_joints[0, :2])
         pelvis_b = nxt.trans + nxt.rest_joints[0]
-        pelvis = (pelvis_b - pelvis_b[0]) @ turn.T
-        pelvis[:, :2] += out.trans[start, :2] + out.rest_joints[0, :2]
+        pelvis = pelvis_b @ turn.T
+        pelvis[:, :2] += shift
         pelvis[:, 2] = pelvis_b[:, 2]
         poses = nxt.poses.copy()
         poses[:, 0] = (Rotation.from_matrix(turn) * root_b).as_rotvec()
@@ -586,6 +593,40 @@ def stitch_motions(motions, blend_seconds: float = 0.5, search_seconds: float = 
         out = Motion(np.concatenate([out.poses[:start], poses]), np.concatenate([out.trans[:start], trans]),
                      out.rest_joints.copy(), out.fps, f"{out.source} + {nxt.source}")
     return out
+
+
+def _planar_alignment(a: Motion, b: Motion) -> tuple[np.ndarray, np.ndarray]:
+    """The turn about world z and horizontal shift that best lay ``b``'s frames onto ``a``'s.
+
+    ``a`` and ``b`` are the overlapping frames of a seam, frame for frame. Kovar et al.'s
+    point-cloud alignment (weighted 2D Procrustes) of their joints, each joint weighted 1 and a
+    foot joint (ankles, toes) that is planted in both clips ``_PLANTED_FOOT_WEIGHT`` more, so the
+    stance foot stays put through the cross-fade. Planted: within ``_PLANTED_HEIGHT_M`` of the
+    joint's lowest height over the overlap and slower than ``_PLANTED_SPEED_M_S`` horizontally.
+    Returns ((3, 3) rotation about z, (2,) shift [m]): ``b``'s point ``p`` goes to ``turn p + shift``.
+    """
+    ja, _ = a.forward_kinematics()
+    jb, _ = b.forward_kinematics()
+    weights = np.ones(ja.shape[:2])
+    planted = np.ones((len(ja), len(_FOOT_JOINTS)), bool)
+    for j in (ja, jb):
+        feet = j[:, _FOOT_JOINTS]
+        speed = np.linalg.norm(np.gradient(feet[..., :2], axis=0), axis=-1) * a.fps if len(j) > 1 else 0.0
+        planted &= (feet[..., 2] < feet[..., 2].min(0) + _PLANTED_HEIGHT_M) & (speed < _PLANTED_SPEED_M_S)
+    weights[:, _FOOT_JOINTS] += _PLANTED_FOOT_WEIGHT * planted
+    w = weights.ravel() / weights.sum()
+    pa, pb = ja[..., :2].reshape(-1, 2), jb[..., :2].reshape(-1, 2)
+    ca, cb = w @ pa, w @ pb
+    da, db = pa - ca, pb - cb
+    angle = np.arctan2(w @ (db[:, 0] * da[:, 1] - db[:, 1] * da[:, 0]), w @ (db * da).sum(1))
+    turn = Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
+    return turn, ca - turn[:2, :2] @ cb
+
+
+_FOOT_JOINTS = [7, 8, 10, 11]  # ankles, toes (SMPL)
+_PLANTED_HEIGHT_M = 0.03  # [m] a foot joint this close to its lowest height over the seam may be planted
+_PLANTED_SPEED_M_S = 0.3  # [m/s] and is planted when it moves slower than this horizontally
+_PLANTED_FOOT_WEIGHT = 20.0  # extra weight of a planted foot joint in the seam's alignment
 
 
 def _pose_features(motion: Motion) -> np.ndarray:

@@ -46,7 +46,7 @@ def bandai_bvh_dir(shared_dir, tmp_path_factory) -> Path:
 
     out = tmp_path_factory.mktemp("bandai")
     wanted = ("walk_normal_001", "run_active_001", "wave-both-hands_normal_001", "walk-turn-left_feminine_001",
-              "raise-up-right-hand_exhausted_001")
+              "raise-up-right-hand_exhausted_001", "walk_normal_004", "walk_normal_005")
     found = set()
     with tarfile.open(DATASET_ARCHIVE, "r:xz") as tar:
         for member in tar:

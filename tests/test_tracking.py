@@ -106,6 +106,14 @@ def test_tracks_a_real_walk_segment_without_residual_force(real_walk):
     assert result.report()["residual_force_bw"] == 0.0
 
 
+@pytest.mark.shared
+def test_default_planner_tracks_a_real_walk_closely(real_walk):
+    """The default planner (32 rollouts, replanning every frame) on 2.5 s of a real walk: within the bar's 5 cm."""
+    result = tracking.track_motion(real_walk.slice(0, 151))
+    assert not result.fell and result.report()["residual_force_bw"] == 0.0
+    assert result.mean_mpjpe_cm < 5.0, result.summary()
+
+
 def test_bad_input_is_rejected():
     with pytest.raises(ValueError, match="kd_ratio"):
         tracking.TrackingConfig(kd_ratio=0.0)
@@ -170,6 +178,23 @@ def test_stitch_cuts_where_the_gait_phases_match(real_walk):
     assert matched < 0.25 * naive, (matched, naive)  # the same phase, not the ends of the clips
     assert s.num_frames == cut + n + (b.num_frames - begin) - n
     assert np.linalg.norm(np.diff(joints[:, 0], axis=0), axis=1).max() < 0.1  # no jump at the seam
+
+
+@pytest.mark.shared
+def test_stitch_keeps_the_stance_foot_planted_through_the_seam(bandai_bvh_dir):
+    """Two real walks: aligned on their planted feet, the seam skates no more than the clips do."""
+    from avatarposer.retarget import retarget_bvh
+    from sim_eval.metrics import evaluate_plausibility
+
+    a, b = (retarget_bvh(next(bandai_bvh_dir.glob(f"*_walk_normal_{k}.bvh"))) for k in ("004", "005"))
+    n = int(round(0.5 * a.fps))
+    cut, _ = tracking._transition(a, b, n, int(round(a.fps)))
+    stitched = tracking.stitch_motions([a, b], blend_seconds=n / a.fps, search_seconds=1.0)
+    seam = evaluate_plausibility(stitched.slice(cut - n, cut + 2 * n), dynamics=False).curves["foot_slide"]
+    # Aligned on the pelvis at the blend's start instead, the planted foot slid 3.1 cm/s on average here.
+    assert 100 * seam.mean() < 1.5, seam
+    skate = [evaluate_plausibility(m, dynamics=False).scalars["foot_skate_speed_cm_s"] for m in (stitched, a)]
+    assert skate[0] < 1.1 * skate[1], skate  # 1.21 against 0.99 cm/s with the pelvis alignment
 
 
 def test_track_command_writes_report_and_motion(tmp_path, capsys):

@@ -34,10 +34,15 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, default=planner.num_samples,
                         help=f"MPPI rollouts per replan ({planner.num_samples})")
     parser.add_argument("--horizon", type=float, default=planner.horizon, help=f"MPPI horizon [s] ({planner.horizon:g})")
+    parser.add_argument("--replan-hz", type=float, default=planner.replan_hz,
+                        help=f"MPPI replanning rate [Hz] ({planner.replan_hz:g})")
+    parser.add_argument("--decay", type=float, default=planner.decay,
+                        help=f"warm-start decay per replan ({planner.decay:g})")
     parser.add_argument("--threads", type=int, default=0, help="rollout threads (0: the calling thread)")
     parser.add_argument("--torque-feedforward", action="store_true",
                         help="add the reference's support torques (inverse dynamics, the ground carrying the "
                         "body through the stance feet) to the servo targets")
+    parser.add_argument("--gain-scale", type=float, default=1.0, help="multiplies every servo stiffness (1)")
 
 
 def run_command(args: argparse.Namespace) -> int:
@@ -58,8 +63,9 @@ def run_command(args: argparse.Namespace) -> int:
     motion = stitch_motions(motions, args.blend, args.stitch_search) if len(motions) > 1 else motions[0]
     if args.seconds is not None:
         motion = motion.slice(0, int(round(args.seconds * motion.fps)) + 1)
-    config = TrackingConfig(mppi=MPPIConfig(num_samples=args.samples, horizon=args.horizon), seed=args.seed,
-                            nthread=args.threads, torque_feedforward=args.torque_feedforward)
+    planner = MPPIConfig(num_samples=args.samples, horizon=args.horizon, replan_hz=args.replan_hz, decay=args.decay)
+    config = TrackingConfig(mppi=planner, seed=args.seed, nthread=args.threads,
+                            torque_feedforward=args.torque_feedforward, gain_scale=args.gain_scale)
     result = track_motion(motion, residual_force=args.residual_force, config=config)
     report = {"motions": [str(p) for p in args.motions], **result.report()}
     write_json(args.json, report)
