@@ -39,25 +39,44 @@ def shared_dir() -> Path:
     return SHARED
 
 
+# Real BVH clips the tests extract from the archive, one temporary folder per set (never into the project).
+BVH_SETS: dict[str, tuple[str, ...]] = {
+    "mixed": ("walk_normal_001", "run_active_001", "wave-both-hands_normal_001", "walk-turn-left_feminine_001",
+              "raise-up-right-hand_exhausted_001"),
+    "walk_pair": ("walk_normal_004", "walk_normal_005"),
+}
+
+
 @pytest.fixture(scope="session")
-def bandai_bvh_dir(shared_dir, tmp_path_factory) -> Path:
-    """A few real BVH clips extracted from the archive into a temporary folder (never into the project)."""
+def bandai_clip_sets(shared_dir, tmp_path_factory) -> dict[str, Path]:
+    """The ``BVH_SETS`` clips, extracted in one pass over the archive: set name -> folder."""
     import tarfile
 
-    out = tmp_path_factory.mktemp("bandai")
-    wanted = ("walk_normal_001", "run_active_001", "wave-both-hands_normal_001", "walk-turn-left_feminine_001",
-              "raise-up-right-hand_exhausted_001", "walk_normal_004", "walk_normal_005")
+    folders = {name: tmp_path_factory.mktemp(f"bandai_{name}") for name in BVH_SETS}
+    wanted = {clip: name for name, clips in BVH_SETS.items() for clip in clips}
     found = set()
     with tarfile.open(DATASET_ARCHIVE, "r:xz") as tar:
         for member in tar:
             hit = next((w for w in wanted if member.name.endswith(f"_{w}.bvh")), None)
             if hit:
                 member.name = Path(member.name).name
-                tar.extract(member, out, filter="data")
+                tar.extract(member, folders[wanted[hit]], filter="data")
                 found.add(hit)
                 if len(found) == len(wanted):
                     break
-    return out
+    return folders
+
+
+@pytest.fixture(scope="session")
+def bandai_bvh_dir(bandai_clip_sets) -> Path:
+    """A folder of five real BVH clips of different contents (``BVH_SETS["mixed"]``)."""
+    return bandai_clip_sets["mixed"]
+
+
+@pytest.fixture(scope="session")
+def bandai_walk_pair_dir(bandai_clip_sets) -> Path:
+    """A folder of two real walks of one style (``BVH_SETS["walk_pair"]``), e.g. to stitch."""
+    return bandai_clip_sets["walk_pair"]
 
 
 def write_motion_dataset(root: Path, frames=(60, 50, 20), test_frames=45, folder: str = "motions") -> Path:

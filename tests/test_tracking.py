@@ -181,12 +181,12 @@ def test_stitch_cuts_where_the_gait_phases_match(real_walk):
 
 
 @pytest.mark.shared
-def test_stitch_keeps_the_stance_foot_planted_through_the_seam(bandai_bvh_dir):
+def test_stitch_keeps_the_stance_foot_planted_through_the_seam(bandai_walk_pair_dir):
     """Two real walks: aligned on their planted feet, the seam skates no more than the clips do."""
     from avatarposer.retarget import retarget_bvh
     from sim_eval.metrics import evaluate_plausibility
 
-    a, b = (retarget_bvh(next(bandai_bvh_dir.glob(f"*_walk_normal_{k}.bvh"))) for k in ("004", "005"))
+    a, b = (retarget_bvh(next(bandai_walk_pair_dir.glob(f"*_walk_normal_{k}.bvh"))) for k in ("004", "005"))
     n = int(round(0.5 * a.fps))
     cut, _ = tracking._transition(a, b, n, int(round(a.fps)))
     stitched = tracking.stitch_motions([a, b], blend_seconds=n / a.fps, search_seconds=1.0)
