@@ -20,7 +20,9 @@ angles leave the hinge ranges are refitted inside them by
 collide with the floor only: mocap limbs pass through the humanoid's capsules
 (hands through the torso, knee past knee), and those contacts trip it. The
 floor contact is stiffer than MuJoCo's default (``CONTACT_SOLREF``, 10 ms
-rather than 20 ms): with the default, heels sank 12 mm at heel strike.
+rather than 20 ms): with the default, heels sank 12 mm at heel strike. Its friction
+cones are elliptic with ``impratio`` 10 (``CONTACT_CONE``, ``CONTACT_IMPRATIO``), MuJoCo's
+setting against slip: with pyramidal cones, stance feet slid and tripped the walks.
 Plain servos (``u = 0``) fall within about 1.3 s of a walk. With
 ``torque_feedforward`` the servo targets also carry :func:`support_torques`
 (the reference's inverse dynamics with the ground holding the body up through
@@ -97,6 +99,11 @@ JOINT_KP: dict[str, float] = {
 # let a heel sink 12 mm at heel strike (2 body weights); 0.01 s is 4x stiffer. (0.005 s sank 1-2 mm but
 # tracked worse: 2 of 11 runs met the bar.)
 CONTACT_SOLREF = (0.01, 1.0)
+# Friction: elliptic cones with impratio 10, MuJoCo's setting against slip. With the default pyramidal cones
+# (impratio 1) loaded stance feet slid, and the three early falls of the 60 Hz planner began with a stance foot
+# sliding 17 cm in 0.1 s; with these all three runs stayed up (docs/tracking.md). About 20 % more CPU a step.
+CONTACT_CONE = mujoco.mjtCone.mjCONE_ELLIPTIC
+CONTACT_IMPRATIO = 10.0
 # Planner noise per joint group, times MPPIConfig.noise: the legs carry the body, the head matters least.
 NOISE_SCALE: dict[str, float] = {
     "left_hip": 1.0, "right_hip": 1.0, "left_knee": 1.0, "right_knee": 1.0, "left_ankle": 1.0, "right_ankle": 1.0,
@@ -232,7 +239,8 @@ def build_plant(motion: Motion, config: TrackingConfig, residual_force: bool) ->
     """The hinge humanoid of ``motion``'s skeleton with the servos, sensors (and weld) of the tracker.
 
     Sensors: ``framepos`` of the 22 joint bodies (SMPL order), then ``framequat`` of the pelvis.
-    The body geoms collide with the floor only (no self-collision), with ``CONTACT_SOLREF``.
+    The body geoms collide with the floor only (no self-collision), with ``CONTACT_SOLREF``, elliptic
+    friction cones and ``CONTACT_IMPRATIO``.
     """
     spec = mjcf.build_humanoid(motion.skeleton, joint_type="hinge", actuators=True,
                                gains=mjcf.humanoid.ActuatorGains(force_limit=config.torque_limit))
@@ -254,6 +262,7 @@ def build_plant(motion: Motion, config: TrackingConfig, residual_force: bool) ->
     model.geom_contype[:], model.geom_conaffinity[:] = 2, 1
     model.geom_contype[floor], model.geom_conaffinity[floor] = 1, 2
     model.geom_solref[:] = CONTACT_SOLREF
+    model.opt.cone, model.opt.impratio = CONTACT_CONE, CONTACT_IMPRATIO
     mass = float(model.body_subtreemass[1])
     for a in range(model.nu):
         joint = model.actuator(a).name[:-2]
