@@ -69,7 +69,7 @@ from .bvh import BvhError, BvhFile, parse_bvh, write_bvh
 from .fk import tree_fk
 from .floor import place_on_floor
 from .motion import DEFAULT_FPS, Motion
-from .skeleton import BODY_TO_WORLD, HEAD, JOINT_NAMES, NEUTRAL_REST_JOINTS, NUM_JOINTS, PARENTS
+from .skeleton import BODY_TO_WORLD, FOOT_JOINTS, HEAD, JOINT_NAMES, NEUTRAL_REST_JOINTS, NUM_JOINTS, PARENTS
 
 MAPS_DIR = Path(__file__).resolve().parent / "maps"
 BUILTIN_MAPS: tuple[str, ...] = ("bandai_namco", "character_creator", "cmu", "mixamo", "smpl")
@@ -101,7 +101,6 @@ _PARALLEL_SIN = np.sin(np.radians(10.0))  # directions closer than this fix one 
 _LEFT_HIP, _RIGHT_HIP, _LEFT_ANKLE, _RIGHT_ANKLE = 1, 2, 7, 8
 Y_UP_TO_Z_UP = BODY_TO_WORLD  # x->x, y->z, z->-y
 _TRUNK = (3, 6, 9, 12, HEAD)  # spine1-3, neck, head
-_FEET = (7, 8, 10, 11)  # ankles and toes
 _CHILDREN = tuple(tuple(c for c, p in enumerate(PARENTS) if p == j) for j in range(NUM_JOINTS))
 
 
@@ -317,7 +316,7 @@ def _synthesise_tpose(bvh: BvhFile, rig: _Rig, A: np.ndarray, ref_rot: np.ndarra
                     d.append(target / np.linalg.norm(target))
             if u:
                 swing = Rotation.align_vectors(np.array(d), np.array(u))[0].as_matrix()
-        if s in smpl_of and smpl_of[s] in _FEET:
+        if s in smpl_of and smpl_of[s] in FOOT_JOINTS:
             # Feet keep their reference (standing, flat-footed) orientation in the body frame, so
             # standing retargets to a near-zero ankle rotation whatever the rig's ankle-to-toe slope.
             corr[s] = corr[rig.source[0]]

@@ -73,7 +73,7 @@ from scipy.spatial.transform import Rotation
 import mjcf
 from avatarposer.heading import facing_rotations_np
 from avatarposer.motion import Motion
-from avatarposer.skeleton import JOINT_NAMES
+from avatarposer.skeleton import FOOT_JOINTS, JOINT_NAMES
 from avatarposer.splines import slerp
 from scipy.ndimage import gaussian_filter1d
 
@@ -100,8 +100,9 @@ JOINT_KP: dict[str, float] = {
 # tracked worse: 2 of 11 runs met the bar.)
 CONTACT_SOLREF = (0.01, 1.0)
 # Friction: elliptic cones with impratio 10, MuJoCo's setting against slip. With the default pyramidal cones
-# (impratio 1) loaded stance feet slid, and the three early falls of the 60 Hz planner began with a stance foot
-# sliding 17 cm in 0.1 s; with these all three runs stayed up (docs/tracking.md). About 20 % more CPU a step.
+# (impratio 1) loaded stance feet slid: the early falls of the 60 Hz planner began with a stance foot sliding
+# 17 cm in 0.1 s. With these cones, 11 of 12 stitched 12 s walks met the bar against 10 of 12, and all three
+# runs that had fallen early got past 7.9 s (docs/tracking.md). About 20 % more CPU a step.
 CONTACT_CONE = mujoco.mjtCone.mjCONE_ELLIPTIC
 CONTACT_IMPRATIO = 10.0
 # Planner noise per joint group, times MPPIConfig.noise: the legs carry the body, the head matters least.
@@ -617,12 +618,12 @@ def _planar_alignment(a: Motion, b: Motion) -> tuple[np.ndarray, np.ndarray]:
     ja, _ = a.forward_kinematics()
     jb, _ = b.forward_kinematics()
     weights = np.ones(ja.shape[:2])
-    planted = np.ones((len(ja), len(_FOOT_JOINTS)), bool)
+    planted = np.ones((len(ja), len(FOOT_JOINTS)), bool)
     for j in (ja, jb):
-        feet = j[:, _FOOT_JOINTS]
+        feet = j[:, list(FOOT_JOINTS)]
         speed = np.linalg.norm(np.gradient(feet[..., :2], axis=0), axis=-1) * a.fps if len(j) > 1 else 0.0
         planted &= (feet[..., 2] < feet[..., 2].min(0) + _PLANTED_HEIGHT_M) & (speed < _PLANTED_SPEED_M_S)
-    weights[:, _FOOT_JOINTS] += _PLANTED_FOOT_WEIGHT * planted
+    weights[:, list(FOOT_JOINTS)] += _PLANTED_FOOT_WEIGHT * planted
     w = weights.ravel() / weights.sum()
     pa, pb = ja[..., :2].reshape(-1, 2), jb[..., :2].reshape(-1, 2)
     ca, cb = w @ pa, w @ pb
@@ -632,7 +633,6 @@ def _planar_alignment(a: Motion, b: Motion) -> tuple[np.ndarray, np.ndarray]:
     return turn, ca - turn[:2, :2] @ cb
 
 
-_FOOT_JOINTS = [7, 8, 10, 11]  # ankles, toes (SMPL)
 _PLANTED_HEIGHT_M = 0.03  # [m] a foot joint this close to its lowest height over the seam may be planted
 _PLANTED_SPEED_M_S = 0.3  # [m/s] and is planted when it moves slower than this horizontally
 _PLANTED_FOOT_WEIGHT = 20.0  # extra weight of a planted foot joint in the seam's alignment
