@@ -159,6 +159,8 @@ BODY_SEGMENTS: dict[str, tuple[tuple[str, float], ...]] = {
     "left_ankle": (("foot", 0.8),),
     "left_foot": (("foot", 0.2),),
 }
+JOINT_DAMPING = 1.0  # [N m s/rad] passive damping of every joint (hinge servos add their kd to it)
+JOINT_ARMATURE = 0.01  # [kg m^2] rotor inertia of every joint dof
 DEFAULT_MASS_KG = 70.0  # body mass of the neutral skeleton; others scale with the head-to-toe span squared
 
 DEFAULT_TIMESTEP = 1.0 / 480.0  # [s]: stable for PD control of the lightest bodies (hands, toes)
@@ -177,10 +179,17 @@ _HEAD_CENTRE = np.array([0.0, 0.09, 0.02])  # [m] head sphere centre from the he
 class ActuatorGains:
     """PD gains of the optional position actuators (hinge models only).
 
+    The damping is the hinge's own (``damping``, passive, ``JOINT_DAMPING + kd``), not the actuator's
+    ``kv``: MuJoCo clamps an actuator's whole force, its damping included, to ``forcerange``, so a
+    saturated servo on a light body loses its damping and oscillates at the timestep's Nyquist rate
+    (measured in the tracker: an ankle servo at its limit flipped between -60 and +13 rad/s every step,
+    and the foot hammered the floor at 9 body weights). Joint damping is never clamped and the
+    implicit integrators treat it exactly. Unsaturated, the two are the same PD law.
+
     Attributes:
         kp: position gain [N m / rad].
-        kd: velocity gain [N m s / rad].
-        force_limit: actuator torque limit [N m].
+        kd: velocity gain [N m s / rad], added to the hinge's damping.
+        force_limit: actuator torque limit [N m] (the position term only).
     """
 
     kp: float = 300.0
@@ -416,12 +425,13 @@ def build_humanoid(skeleton: Skeleton | None = None, *, joint_type: str = "ball"
         elif joint_type == "ball":
             cone = np.abs(joint_ranges_deg(name)).max()
             body.add_joint(name=name, type=mujoco.mjtJoint.mjJNT_BALL, limited=mujoco.mjtLimited.mjLIMITED_TRUE,
-                           range=[0.0, np.radians(cone)], damping=1.0, armature=0.01)
+                           range=[0.0, np.radians(cone)], damping=JOINT_DAMPING, armature=JOINT_ARMATURE)
         else:
             for k, axis in enumerate("xyz"):
                 body.add_joint(name=f"{name}_{axis}", type=mujoco.mjtJoint.mjJNT_HINGE, axis=np.eye(3)[k],
                                limited=mujoco.mjtLimited.mjLIMITED_TRUE,
-                               range=np.radians(joint_ranges_deg(name)[k]), damping=1.0, armature=0.01)
+                               range=np.radians(joint_ranges_deg(name)[k]), damping=JOINT_DAMPING,
+                               armature=JOINT_ARMATURE)
         g = geoms[j]
         common = {"name": f"{name}_geom", "rgba": [0.8, 0.6, 0.4, 1.0], "friction": [1.0, 0.005, 0.0001],
                   "condim": 3}
@@ -509,7 +519,8 @@ def _add_actuators(spec: mujoco.MjSpec, joint_type: str, gains: ActuatorGains) -
             for axis in "xyz":
                 act = spec.add_actuator(name=f"{name}_{axis}", target=f"{name}_{axis}",
                                         trntype=mujoco.mjtTrn.mjTRN_JOINT)
-                act.set_to_position(kp=gains.kp, kv=gains.kd)
+                act.set_to_position(kp=gains.kp)
+                spec.joint(f"{name}_{axis}").damping = [JOINT_DAMPING + gains.kd, 0.0, 0.0]  # never clamped
                 act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
                 act.forcerange = [-gains.force_limit, gains.force_limit]
         else:

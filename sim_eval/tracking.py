@@ -10,8 +10,10 @@ motion (captured, predicted or synthetic).
 
 Plant: x-y-z hinge triples (``joint_type="hinge"``) with one position servo per
 hinge, stiffness ``JOINT_KP`` [N m/rad] (for the ``mjcf.DEFAULT_MASS_KG``
-humanoid) times the subject's mass over it, damping ``kd_ratio * kp``, torque
-limit ``torque_limit``; timestep 1/480 s, implicitfast. The servo target of a
+humanoid) times the subject's mass over it, damping ``kd_ratio * kp`` on the hinge
+(never clamped by the torque limit ``torque_limit``; inside the actuator, a saturated ankle
+servo lost its damping and the foot chattered at 240 Hz, see ``mjcf.ActuatorGains``);
+timestep 1/480 s, implicitfast. The servo target of a
 hinge is ``q_ref + (kv / kp) qdot_ref + u``: the reference angle (the motion's
 frames as intrinsic XYZ Euler angles, linear between frames; joints whose
 angles leave the hinge ranges are refitted inside them by
@@ -269,7 +271,10 @@ def build_plant(motion: Motion, config: TrackingConfig, residual_force: bool) ->
         joint = model.actuator(a).name[:-2]
         kp = JOINT_KP[joint] * config.gain_scale * mass / mjcf.humanoid.DEFAULT_MASS_KG
         model.actuator_gainprm[a, 0] = kp
-        model.actuator_biasprm[a, 1:3] = -kp, -config.kd_ratio * kp
+        model.actuator_biasprm[a, 1:3] = -kp, 0.0
+        # The servo's damping is the hinge's, never clamped by the torque limit (mjcf.ActuatorGains).
+        model.dof_damping[model.jnt_dofadr[model.actuator_trnid[a, 0]]] = (mjcf.humanoid.JOINT_DAMPING
+                                                                            + config.kd_ratio * kp)
     return model
 
 

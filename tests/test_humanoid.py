@@ -210,7 +210,8 @@ def test_hinge_model_with_position_actuators():
     m = mjcf.compile_humanoid(joint_type="hinge", actuators=True, gains=mjcf.ActuatorGains(kp=123.0, kd=4.0))
     assert (m.nq, m.nu) == (70, 63)
     act = m.actuator("left_knee_x")
-    assert act.gainprm[0] == 123.0 and act.biasprm[1] == -123.0 and act.biasprm[2] == -4.0
+    assert act.gainprm[0] == 123.0 and act.biasprm[1] == -123.0 and act.biasprm[2] == 0.0
+    assert m.dof_damping[m.joint("left_knee_x").dofadr[0]] == mjcf.humanoid.JOINT_DAMPING + 4.0  # kd on the hinge
     assert m.actuator_trnid[act.id][0] == m.joint("left_knee_x").id
 
 

@@ -86,6 +86,31 @@ def test_torque_feedforward_holds_a_crouch_up():
     assert torques.shape == (ref.num_frames, plant.nv - 6) and np.isfinite(torques).all()
 
 
+def test_a_saturated_servo_stays_damped():
+    """A servo target 0.6 rad away saturates the ankle servo (kp 1880 N m/rad at 0.27 rad is its 500 N m).
+    With the damping inside the actuator, MuJoCo clamped it with the force and the light foot flipped
+    between -60 and +13 rad/s every step; as the hinge's damping it settles smoothly."""
+    import mujoco
+
+    standing = _standing(fps=60.0)
+    plant = tracking.build_plant(standing, tracking.TrackingConfig(), residual_force=False)
+    plant.opt.gravity[:] = 0.0  # no floor load: the foot swings free
+    data = mujoco.MjData(plant)
+    data.qpos[:] = motion_to_qpos(standing, "hinge")[0]
+    data.qpos[2] += 0.5
+    ankle = plant.actuator("left_ankle_x")
+    dof = plant.jnt_dofadr[ankle.trnid[0]]
+    data.ctrl[:] = data.qpos[plant.jnt_qposadr[plant.actuator_trnid[:, 0]]]
+    data.ctrl[ankle.id] += 0.6
+    speed = []
+    for _ in range(240):
+        mujoco.mj_step(plant, data)
+        speed.append(data.qvel[dof])
+    assert abs(data.actuator_force[ankle.id]) < 20.0  # it got there
+    flips = np.diff(np.sign(np.diff(speed))) != 0
+    assert flips.mean() < 0.1 and np.abs(speed).max() < 10.0
+
+
 def test_floating_body_falls_without_residual_force_and_is_held_with_it():
     floating = _standing(lift=1.0)
     result = tracking.track_motion(floating, config=FAST)
