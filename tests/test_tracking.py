@@ -88,8 +88,9 @@ def test_torque_feedforward_holds_a_crouch_up():
 
 def test_a_saturated_servo_stays_damped():
     """A servo target 0.6 rad away saturates the ankle servo (kp 1880 N m/rad at 0.27 rad is its 500 N m).
-    With the damping inside the actuator, MuJoCo clamped it with the force and the light foot flipped
-    between -60 and +13 rad/s every step; as the hinge's damping it settles smoothly."""
+    With the damping inside the actuator, MuJoCo clamps it with the force: here the ankle was still at
+    the 500 N m limit after 0.5 s, and in the tracker the foot flipped between -60 and +13 rad/s every
+    step. As the hinge's damping, it settles smoothly."""
     import mujoco
 
     standing = _standing(fps=60.0)

@@ -22,7 +22,8 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--actuators", action="store_true",
                         help="add actuators: position servos (hinge) or torque motors (ball)")
     parser.add_argument("--kp", type=float, default=ActuatorGains.kp, help="position gain [N m/rad] (hinge servos)")
-    parser.add_argument("--kd", type=float, default=ActuatorGains.kd, help="servo damping [N m s/rad], set on the hinges (hinge servos)")
+    parser.add_argument("--kd", type=float, default=ActuatorGains.kd,
+                        help="servo damping [N m s/rad], set on the hinges (hinge servos)")
     parser.add_argument("--primitives", action="store_true",
                         help="with an SMPL model: capsules instead of skin convex hulls")
     parser.add_argument("--mass", type=float, default=None,
