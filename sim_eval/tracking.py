@@ -103,8 +103,9 @@ JOINT_KP: dict[str, float] = {
 CONTACT_SOLREF = (0.01, 1.0)
 # Friction: elliptic cones with impratio 10, MuJoCo's setting against slip. With the default pyramidal cones
 # (impratio 1) loaded stance feet slid: the early falls of the 60 Hz planner began with a stance foot sliding
-# 17 cm in 0.1 s. With these cones, 11 of 12 stitched 12 s walks met the bar against 10 of 12, and all three
-# runs that had fallen early got past 7.9 s (docs/tracking.md). About 20 % more CPU a step.
+# 17 cm in 0.1 s (perhaps the servo chatter that the hinge damping later fixed; not rechecked). With these
+# cones, 11 of 12 stitched 12 s walks met the bar against 10 of 12, both before that fix (docs/tracking.md).
+# About 20 % more CPU a step.
 CONTACT_CONE = mujoco.mjtCone.mjCONE_ELLIPTIC
 CONTACT_IMPRATIO = 10.0
 # Planner noise per joint group, times MPPIConfig.noise: the legs carry the body, the head matters least.
