@@ -58,7 +58,9 @@ class ContactRule:
     finite difference (causal, central, frame pair).
 
     The defaults are the pipeline's, chosen on 29 Bandai clips (walks, runs, raised hands) with the
-    shipped model: MPJPE 2.13 -> 2.08 cm, jitter x1.14, no sole under the floor (``docs/physics.md``).
+    shipped model: MPJPE 2.13 -> 2.08 cm, jitter x1.14, no sole under the floor; ``blend_seconds`` 0.2 s (from
+    0.12) on the 29 log-alone clips of ``benchmarks/bench_floor_contact.py``, three sets: jitter x1.21 -> x1.12 on
+    Bandai's held-out contents, x0.98 / x1.01 on CMU / DeepMimic, MPJPE unchanged (``docs/physics.md``).
 
     Attributes:
         plant_height, plant_speed: [m], [m/s] a foot lower than this and slower than this is planted.
@@ -82,7 +84,7 @@ class ContactRule:
     release_height: float = 0.05
     release_speed: float = 0.3
     release_distance: float = 0.02
-    blend_seconds: float = 0.12
+    blend_seconds: float = 0.2
     tolerance: float = 1e-4
     speed_axis: str = "horizontal"
     min_seconds: float = 0.0

@@ -23,7 +23,7 @@ crawl, get-ups, spin kick). Bars (issue 19 item 4), per set: sole p10 >= -1 cm o
 penetration with contact <= the ground truth's + 0.2 cm on every clip; MPJPE with contact <= 1.02x
 without, and jitter <= 1.2x without (ratios of the set's means; the worst clip is printed too).
 
-    .venv/bin/python benchmarks/bench_floor_contact.py [--quick] [--seconds 15] [--rate 90] [--checkpoint default]
+    .venv/bin/python benchmarks/bench_floor_contact.py [--quick] [--seconds 15] [--rate 90] [--checkpoint default] [--sets Bandai ...]
 
 ``--quick``: 3 clips per set (about 1 min on one core); default 9-10 per set (about 2.5 min). Prints a
 Markdown table per set and one PASS/FAIL line per bar and set, with its worst clip.
@@ -199,6 +199,8 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=90.0, help="headset log rate [Hz]")
     parser.add_argument("--checkpoint", default="default")
     parser.add_argument("--data", type=Path, default=DATA, help="folder of the three archives (../shared/data)")
+    parser.add_argument("--sets", nargs="+", metavar="WORD", help="only the sets whose name holds one of these "
+                        "words (e.g. Bandai CMU DeepMimic); default all three")
     args = parser.parse_args()
     torch.set_num_threads(1)
     predictor = load_checkpoint(args.checkpoint)
@@ -206,6 +208,8 @@ def main() -> None:
     results: dict[str, dict[str, dict[str, float]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for set_name, (archive, fps_in, clips, quick) in SETS.items():
+            if args.sets and not any(word.lower() in set_name.lower() for word in args.sets):
+                continue
             tails = quick if args.quick else clips
             folder = Path(tmp) / set_name.split()[0]
             files = extract(args.data / archive, tails, folder)
