@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import AvatarPoserError
-from .features import TrackerSignals
-from .motion import DEFAULT_FPS, Motion
+from .headset.features import TrackerSignals
+from .data.motion import DEFAULT_FPS, Motion
 
 
 # A clip of the shipped model's test split (never seen in training), used when ../shared is there.
@@ -60,13 +60,13 @@ def ground_truth(input_path: Path | None, synthetic: str | None, seconds: float,
             synthetic = "walk"
             print("../shared is not here: using a synthetic walk")
     if path is None:
-        from .synthetic import synthetic_motion
+        from .data.synthetic import synthetic_motion
 
         motion = synthetic_motion(synthetic, seconds=seconds, fps=DEFAULT_FPS, seed=0)
         return motion, f"synthetic {synthetic}, {seconds:g} s"
     suffix = path.suffix.lower()
     if suffix == ".bvh":
-        from .retarget import retarget_bvh
+        from .data.retarget import retarget_bvh
 
         return retarget_bvh(path, fps=DEFAULT_FPS), source
     if suffix == ".csv" or (suffix == ".npz" and is_tracker_log(path)):
@@ -78,7 +78,7 @@ def ground_truth(input_path: Path | None, synthetic: str | None, seconds: float,
 
 def headset_log(motion: Motion, rate: float) -> TrackerSignals:
     """The head and wrist poses of ``motion`` as a headset at ``rate`` [Hz] would log them (with timestamps)."""
-    from .resample import motion_at_times
+    from .headset.resample import motion_at_times
 
     times = np.arange(0.0, motion.duration - 1.0 / motion.fps + 1e-9, 1.0 / rate)
     signals = TrackerSignals.from_motion(motion_at_times(motion, times))

@@ -47,11 +47,11 @@ import numpy as np
 import viser
 
 from .errors import AvatarPoserError
-from .heading import heading_angle_np
+from .geometry.heading import heading_angle_np
 from .live.access import is_loopback
-from .motion import Motion
-from .rotations import matrix_to_quaternion_np
-from .skeleton import HEAD, NUM_JOINTS, PARENTS, TRACKED_JOINTS
+from .data.motion import Motion
+from .geometry.rotations import matrix_to_quaternion_np
+from .geometry.skeleton import HEAD, NUM_JOINTS, PARENTS, TRACKED_JOINTS
 
 # Colours (RGB 0-255); lines and dots are unlit, so the page shows exactly these.
 # Both differ from the page's own orange and blue (Mantine's #fd7e14, #228be6) by > 50 in a channel.
@@ -236,7 +236,7 @@ class MotionView(_ServedView):
     def __init__(self, motion: Motion, reference: Motion | None = None, *, host: str = "127.0.0.1",
                  port: int = 8080):
         if not isinstance(motion, Motion):
-            raise ViewInputError(f"motion must be an avatarposer.motion.Motion, got {type(motion).__name__}")
+            raise ViewInputError(f"motion must be an avatarposer.data.motion.Motion, got {type(motion).__name__}")
         if reference is not None and not isinstance(reference, Motion):
             raise ViewInputError(f"reference must be a Motion or None, got {type(reference).__name__}")
         self._motion = motion

@@ -14,7 +14,7 @@ timestamps, per clip:
   MuJoCo humanoid under z = 0, counted past 5 mm, mean over all frames) [cm], the same metric for
   the ground truth and both predictions; ``skate``: foot skating, ``foot_skate_speed_cm_s`` [cm/s]
   (whether planted feet stay planted; no bar);
-* ``MPJPE`` [cm] and ``jitter`` [10^2 m/s^3] (``avatarposer.metrics.sequence_metrics``), without
+* ``MPJPE`` [cm] and ``jitter`` [10^2 m/s^3] (``avatarposer.evaluate.metrics.sequence_metrics``), without
   and with floor contact, and their ratios.
 
 Sets: Bandai's held-out contents (turning walks, raised hands: the shipped model saw no take of
@@ -45,15 +45,15 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from avatarposer.contact import lowest_soles  # noqa: E402
-from avatarposer.dataset import load_motion_file  # noqa: E402
+from avatarposer.data.contact import lowest_soles  # noqa: E402
+from avatarposer.data.dataset import load_motion_file  # noqa: E402
 from avatarposer.demo import headset_log  # noqa: E402
-from avatarposer.features import load_tracker_log, save_tracker_log  # noqa: E402
-from avatarposer.metrics import sequence_metrics  # noqa: E402
-from avatarposer.model import load_checkpoint  # noqa: E402
-from avatarposer.motion import DEFAULT_FPS, Motion  # noqa: E402
-from avatarposer.pipeline import predict_from_trackers  # noqa: E402
-from avatarposer.resample import motion_at_times  # noqa: E402
+from avatarposer.headset.features import load_tracker_log, save_tracker_log  # noqa: E402
+from avatarposer.evaluate.metrics import sequence_metrics  # noqa: E402
+from avatarposer.learn.checkpoint import load_checkpoint  # noqa: E402
+from avatarposer.data.motion import DEFAULT_FPS, Motion  # noqa: E402
+from avatarposer.runtime.pipeline import predict_from_trackers  # noqa: E402
+from avatarposer.headset.resample import motion_at_times  # noqa: E402
 from sim_eval.metrics import plausibility_metrics  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"

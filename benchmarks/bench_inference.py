@@ -30,14 +30,16 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from avatarposer.features import TrackerSignals, tracker_features
-from avatarposer.ik import refine_arms, two_bone_ik
-from avatarposer.model import Predictor, build_model, load_checkpoint
-from avatarposer.motion import Motion
-from avatarposer.onnx_step import OnnxStep
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS
-from avatarposer.streaming import StreamingPoser
-from avatarposer.train import MotionWindows, TrainConfig, pose_loss
+from avatarposer.headset.features import TrackerSignals, tracker_features
+from avatarposer.geometry.ik import refine_arms, two_bone_ik
+from avatarposer.learn.predictor import Predictor
+from avatarposer.learn.networks import build_model
+from avatarposer.learn.checkpoint import load_checkpoint
+from avatarposer.data.motion import Motion
+from avatarposer.learn.onnx_step import OnnxStep
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS
+from avatarposer.runtime.streaming import StreamingPoser
+from avatarposer.learn.train import MotionWindows, TrainConfig, pose_loss
 from timing import median_seconds
 
 MODELS = ("avatarposer", "default")
@@ -114,8 +116,8 @@ def streaming_latency(signals: TrackerSignals, repeats: int) -> dict[str, float]
 def step_parts(signals: TrackerSignals, repeats: int) -> dict[str, float]:
     """Median seconds of each part of the student's ``StreamingPoser.step`` on one frame after a full
     window (each part on the same frame, so the parts add up to about the step)."""
-    from avatarposer.features import is_rotation
-    from avatarposer.model import RotationSmoother
+    from avatarposer.headset.features import is_rotation
+    from avatarposer.learn.predictor import RotationSmoother
 
     poser = StreamingPoser(load_checkpoint("streaming"), NEUTRAL_REST_JOINTS)
     for t in range(61):

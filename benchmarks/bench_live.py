@@ -26,9 +26,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from avatarposer.features import TrackerSignals  # noqa: E402
+from avatarposer.headset.features import TrackerSignals  # noqa: E402
 from avatarposer.live.replay import prepare_frames, replay_frames  # noqa: E402
-from avatarposer.synthetic import synthetic_motion  # noqa: E402
+from avatarposer.data.synthetic import synthetic_motion  # noqa: E402
 
 RATE = 90.0
 TARGETS_MS = {1: 8.0, 8: 20.0}  # p99 round trip, issue 7 item 7

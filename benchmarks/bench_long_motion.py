@@ -36,8 +36,8 @@ def treadmill_walk(frames: int):
     """A ``frames``-frame synthetic walk at 60 fps: a 20 s walk tiled, its horizontal drift removed per tile."""
     import numpy as np
 
-    from avatarposer.motion import Motion
-    from avatarposer.synthetic import synthetic_motion
+    from avatarposer.data.motion import Motion
+    from avatarposer.data.synthetic import synthetic_motion
 
     walk = synthetic_motion("walk", seconds=20.0)
     n = walk.num_frames

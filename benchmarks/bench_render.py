@@ -26,7 +26,7 @@ from sim_eval.render import MotionRenderer, render_motion  # noqa: E402  (sets M
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from avatarposer.synthetic import synthetic_motion  # noqa: E402
+from avatarposer.data.synthetic import synthetic_motion  # noqa: E402
 
 
 def main() -> None:

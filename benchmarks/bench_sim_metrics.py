@@ -13,8 +13,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from avatarposer.motion import Motion  # noqa: E402
-from avatarposer.synthetic import synthetic_motion  # noqa: E402
+from avatarposer.data.motion import Motion  # noqa: E402
+from avatarposer.data.synthetic import synthetic_motion  # noqa: E402
 from sim_eval.metrics import evaluate_plausibility, humanoid_for  # noqa: E402
 from sim_eval.replay import motion_to_qpos, replay_kinematics  # noqa: E402
 from timing import median_seconds  # noqa: E402

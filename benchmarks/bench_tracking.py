@@ -26,8 +26,8 @@ import tarfile  # noqa: E402
 import tempfile  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from avatarposer.dataset import load_motion_file  # noqa: E402
-from avatarposer.motion import Motion  # noqa: E402
+from avatarposer.data.dataset import load_motion_file  # noqa: E402
+from avatarposer.data.motion import Motion  # noqa: E402
 from sim_eval.tracking import FRAME_HZ, TrackingConfig, stitch_motions, track_motion  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"

@@ -1,4 +1,4 @@
-"""An SMPL-22 MuJoCo humanoid built with ``mujoco.MjSpec`` from a :class:`~avatarposer.skeleton.Skeleton`.
+"""An SMPL-22 MuJoCo humanoid built with ``mujoco.MjSpec`` from a :class:`~avatarposer.geometry.skeleton.Skeleton`.
 
 Layout (the contract other modules rely on):
 
@@ -27,7 +27,7 @@ Layout (the contract other modules rely on):
   rounded boxes (convex meshes, every edge rounded): the heel geom in the ankle body from
   ``FOOT_SHAPE["heel"]`` (3 cm, scaled) behind the ankle to the toe joint, the toe geom in the toe body in
   front of it. Their flat soles lie ``calibration.sole_clearance`` below the rest toe joints, the sole
-  points of :func:`avatarposer.floor.sole_points`, so a clip put on the floor by the floor rule stands on
+  points of :func:`avatarposer.data.floor.sole_points`, so a clip put on the floor by the floor rule stands on
   its soles. With a body model, the other geoms are convex hulls of the skin vertices of each part.
 * Mass and inertia (not from the geoms): total ``mass`` (default ``DEFAULT_MASS_KG``
   scaled by the square of the head-to-toe span) split over the bodies by de
@@ -61,8 +61,8 @@ from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from avatarposer.errors import AvatarPoserError
-from avatarposer.skeleton import foot_shape, head_to_toe_span, sole_clearance
-from avatarposer.skeleton import (FOOT_JOINTS, JOINT_NAMES, JOINT_RANGES_DEG, NEUTRAL_REST_JOINTS, PARENTS,
+from avatarposer.geometry.skeleton import foot_shape, head_to_toe_span, sole_clearance
+from avatarposer.geometry.skeleton import (FOOT_JOINTS, JOINT_NAMES, JOINT_RANGES_DEG, NEUTRAL_REST_JOINTS, PARENTS,
                                   SOLE_BELOW_TOE, Skeleton, check_rest_plausible, joint_ranges_deg)
 
 
@@ -118,10 +118,10 @@ LIMB_RADII: dict[str, tuple[str, str]] = {"hip": ("thigh", "knee"), "knee": ("kn
 # trunk under hanging arms (a trunk section is never wider than the shoulder joints' half spacing less the
 # upper arm's radius and this), so the rest and standing poses have no contact there.
 STANDING_GAP = 0.01
-# Feet: ``avatarposer.skeleton.FOOT_SHAPE`` (``foot_shape``: scaled to the body), shared with the floor contact.
+# Feet: ``avatarposer.geometry.skeleton.FOOT_SHAPE`` (``foot_shape``: scaled to the body), shared with the floor contact.
 # The sole depth under the toe joint is SOLE_BELOW_TOE (``skeleton.sole_clearance``), shared with the floor rule.
 
-# Joint ranges: ``avatarposer.skeleton.JOINT_RANGES_DEG`` (one table; the importers' range checks read it too).
+# Joint ranges: ``avatarposer.geometry.skeleton.JOINT_RANGES_DEG`` (one table; the importers' range checks read it too).
 # Ball knees and elbows: flexion axis (SMPL frame, flexion is a positive rotation about it), the largest
 # rotation off that axis [deg] (abduction and twist together) and the hyperextension [deg] their
 # ligament tendons allow.
@@ -323,7 +323,7 @@ def _foot_boxes(skeleton: Skeleton, ankle: int, toe: int, width: float = 1.0
 
     The heel geom reaches from ``FOOT_SHAPE["heel"]`` behind the ankle to the toe joint, from the sole up to the
     ankle; the toe geom from the toe joint forward, from the sole up. Both soles are
-    ``sole_clearance`` below the rest toe joint, where :func:`avatarposer.floor.sole_points` puts them.
+    ``sole_clearance`` below the rest toe joint, where :func:`avatarposer.data.floor.sole_points` puts them.
     ``width`` scales the half width (the thinnest plausible body's feet).
     """
     rest = skeleton.rest_joints
@@ -449,7 +449,7 @@ def build_humanoid(skeleton: Skeleton | None = None, *, joint_type: str = "ball"
         actuators: add one position actuator per hinge with ``gains`` (hinge models),
             or three torque motors per ball joint (ball models; the controller does the PD).
         gains: PD gains and torque limit of the actuators.
-        body_model: an ``avatarposer.body_model.BodyModel``; if given, geoms are convex
+        body_model: an ``avatarposer.data.body_model.BodyModel``; if given, geoms are convex
             hulls of its skin (feet stay rounded boxes) and the skeleton comes from it and ``betas``.
         betas: shape coefficients for ``body_model``.
         mass: total body mass [kg]; default ``DEFAULT_MASS_KG`` times the squared head-to-toe span
@@ -457,7 +457,7 @@ def build_humanoid(skeleton: Skeleton | None = None, *, joint_type: str = "ball"
         timestep: physics step [s]; every rate in ``CONTROL_RATES_HZ`` must be a whole number of steps.
         scale: the body's size over a person's, as the user states it (1: a person). The skeleton must be
             a plausible body at that size (``skeleton.check_rest_plausible``: upright, bones and height in
-            range), else :class:`~avatarposer.skeleton.SkeletonError` naming the skeleton, before MuJoCo runs.
+            range), else :class:`~avatarposer.geometry.skeleton.SkeletonError` naming the skeleton, before MuJoCo runs.
         thin: every capsule and foot at its thinnest plausible size (``BODY_RATIOS``' second column), with the
             typical body's masses and excluded pairs: the humanoid that measures a motion's capture floor of
             self-penetration (:func:`sim_eval.metrics.evaluate_plausibility`). Ignored with ``body_model``.

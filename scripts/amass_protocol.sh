@@ -34,7 +34,7 @@ mkdir -p "$W/lists"
 # 1. File lists relative to AMASS_DIR: protocol 1 from the official split lists, protocol 2 by subset.
 $PY - "$AMASS" "$W/lists" "$SPLITS" $PROTOCOLS <<'EOF'
 import json, sys
-from avatarposer.protocols import write_protocol_lists
+from avatarposer.evaluate.protocols import write_protocol_lists
 amass, out, splits, *protocols = sys.argv[1:]
 summary = write_protocol_lists(amass, out, splits or None, tuple(int(p) for p in protocols))
 missing = summary.get("protocol2", {}).get("missing_train_subsets")
@@ -62,7 +62,7 @@ for p in $PROTOCOLS; do
     $A eval --checkpoint "$R/ckpt.pt" --data "$D" --ik "$IK" --json "$W/protocol1/eval.json" > "$W/protocol1/eval.md"
     ROWS+=("Protocol 1" "CMU+BMLrub+HDM05" "$W/protocol1/eval.json")
   else
-    $PY -c 'import sys; from avatarposer.protocols import write_subset_splits; print("protocol 2 test clips:", write_subset_splits(sys.argv[1]))' "$D"
+    $PY -c 'import sys; from avatarposer.evaluate.protocols import write_subset_splits; print("protocol 2 test clips:", write_subset_splits(sys.argv[1]))' "$D"
     for s in Transitions_mocap HumanEva; do
       $A eval --checkpoint "$R/ckpt.pt" --data "$D" --split "test_$s" --ik "$IK" \
         --json "$W/protocol2/eval_$s.json" > "$W/protocol2/eval_$s.md"
@@ -74,7 +74,7 @@ done
 # 5. Table 1.
 $PY - "${ROWS[@]}" <<'EOF' | tee "$W/table1.md"
 import sys
-from avatarposer.protocols import table_1
+from avatarposer.evaluate.protocols import table_1
 args = sys.argv[1:]
 print(table_1([tuple(args[i:i + 3]) for i in range(0, len(args), 3)]), end="")
 EOF

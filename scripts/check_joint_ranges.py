@@ -1,7 +1,7 @@
 """Every imported frame of whole mocap sets against the humanoid's joint ranges, the spine split and flat feet.
 
 For each set (a folder, a tar archive or files of BVH clips; DeepMimic ``.txt`` motions when
-``avatarposer.deepmimic`` exists), every clip is imported as ``data build`` does (60 fps, on the floor)
+``avatarposer.data.deepmimic`` exists), every clip is imported as ``data build`` does (60 fps, on the floor)
 and measured:
 
 * joint ranges: per frame and joint, how far the local rotation lies beyond
@@ -33,9 +33,9 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from avatarposer.dataset import fps_override, parse_fps_overrides  # noqa: E402
-from avatarposer.floor import planted_heel_toe_difference  # noqa: E402
-from avatarposer.skeleton import JOINT_NAMES, joint_range_excess_deg  # noqa: E402
+from avatarposer.data.dataset import fps_override, parse_fps_overrides  # noqa: E402
+from avatarposer.data.floor import planted_heel_toe_difference  # noqa: E402
+from avatarposer.geometry.skeleton import JOINT_NAMES, joint_range_excess_deg  # noqa: E402
 
 RANGE_BAR_DEG, SPINE_BAR_DEG, FOOT_BAR_CM = 5.0, 15.0, 0.5
 SPINE = (3, 6, 9)
@@ -69,12 +69,12 @@ def measure(motion) -> dict:
 def _load(path: str, fps_in: float | None):
     """A clip as ``data import`` reads it: at 60 fps, on the floor."""
     if path.lower().endswith(".txt"):  # DeepMimic, at its own rate and height
-        from avatarposer.deepmimic import load_deepmimic
-        from avatarposer.floor import place_on_floor
-        from avatarposer.motion import DEFAULT_FPS
+        from avatarposer.data.deepmimic import load_deepmimic
+        from avatarposer.data.floor import place_on_floor
+        from avatarposer.data.motion import DEFAULT_FPS
 
         return place_on_floor(load_deepmimic(path)).resample(DEFAULT_FPS)
-    from avatarposer.dataset import load_motion_file
+    from avatarposer.data.dataset import load_motion_file
 
     return load_motion_file(path, fps_in=fps_in) if fps_in is not None else load_motion_file(path)
 
@@ -170,7 +170,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     rules = parse_fps_overrides(args.fps_in)
     try:
-        import avatarposer.deepmimic  # noqa: F401
+        import avatarposer.data.deepmimic  # noqa: F401
         suffixes = (".bvh", ".txt")
     except ImportError:
         suffixes = (".bvh",)

@@ -52,19 +52,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from avatarposer import skeleton as skel  # noqa: E402
-from avatarposer.amass import AmassFileError  # noqa: E402,F401  (typed errors are imported for the children)
-from avatarposer.bvh import BvhFile, parse_bvh  # noqa: E402
-from avatarposer.calibration import HEAD_JOINT_FRACTION, HEAD_HEIGHT_RANGE, Calibration, rest_head_height  # noqa: E402
-from avatarposer.dataset import build_dataset, load_motion_file, read_dataset_list  # noqa: E402
-from avatarposer.devices import DEFAULT_OFFSETS  # noqa: E402
-from avatarposer.features import TrackerSignals, is_rotation, load_tracker_log, save_tracker_log  # noqa: E402
-from avatarposer.model import (AvatarPoser, Predictor, build_model, load_checkpoint,  # noqa: E402
-                               load_official_state_dict, save_weights)
-from avatarposer.motion import Motion  # noqa: E402
-from avatarposer.retarget import export_bvh, load_joint_map, retarget_bvh  # noqa: E402
-from avatarposer.skeleton import FPS_RANGE, JOINT_NAMES, MAX_POSITION, NEUTRAL_REST_JOINTS, Skeleton  # noqa: E402
-from avatarposer.synthetic import synthetic_motion  # noqa: E402
+from avatarposer.geometry import skeleton as skel  # noqa: E402
+from avatarposer.data.amass import AmassFileError  # noqa: E402,F401  (typed errors are imported for the children)
+from avatarposer.data.bvh import BvhFile, parse_bvh  # noqa: E402
+from avatarposer.headset.calibration import (HEAD_JOINT_FRACTION, HEAD_HEIGHT_RANGE, Calibration, rest_head_height)  # noqa: E402
+from avatarposer.data.dataset import build_dataset, load_motion_file, read_dataset_list  # noqa: E402
+from avatarposer.headset.devices import DEFAULT_OFFSETS  # noqa: E402
+from avatarposer.headset.features import TrackerSignals, is_rotation, load_tracker_log, save_tracker_log  # noqa: E402
+from avatarposer.learn.networks import AvatarPoser, build_model
+from avatarposer.learn.predictor import Predictor
+from avatarposer.learn.checkpoint import load_checkpoint, load_official_state_dict, save_weights
+from avatarposer.data.motion import Motion  # noqa: E402
+from avatarposer.data.retarget import export_bvh, load_joint_map, retarget_bvh  # noqa: E402
+from avatarposer.geometry.skeleton import (FPS_RANGE, JOINT_NAMES, MAX_POSITION, NEUTRAL_REST_JOINTS, Skeleton)  # noqa: E402
+from avatarposer.data.synthetic import synthetic_motion  # noqa: E402
 from sim_eval.export import export_phc, load_phc, phc_entry  # noqa: E402
 
 OUTCOMES = ("typed error", "accepted", "untyped crash", "silent garbage", "hang or memory")
@@ -1293,7 +1294,7 @@ def _read_dataset(ds: Path):
     a rebuild over it (which cleans up an earlier build's clips). Each runs even when another raised; files
     outside the folder, or not written by the project, that changed make the result garbage whatever
     was raised, else the first error is raised."""
-    from avatarposer import dataset
+    from avatarposer.data import dataset
 
     case = ds.parent
     before = _canaries_state(case)
@@ -1328,34 +1329,34 @@ def _canaries_state(case: Path) -> dict[Path, bytes | None]:
 # the table ------------------------------------------------------------------------------
 def _readers() -> list[Reader]:
     motion_npz = _npz_reader("motion .npz", "m.npz", _seed_motion_file, Motion.load,
-                             "from avatarposer.motion import Motion; Motion.load({path!r})", _motion_physical,
+                             "from avatarposer.data.motion import Motion; Motion.load({path!r})", _motion_physical,
                              _motion_bombs)
     amass = _npz_reader("AMASS .npz", "a_poses.npz", _seed_amass, load_motion_file,
-                        "from avatarposer.dataset import load_motion_file; load_motion_file({path!r})",
+                        "from avatarposer.data.dataset import load_motion_file; load_motion_file({path!r})",
                         _amass_physical, _amass_bombs)
     return [
         motion_npz,
         Reader("tracker CSV", "log.csv", _seed_tracker_csv, _tracker_csv_mutate,
                _read_tracker_csv,
-               "from avatarposer.features import load_tracker_log; load_tracker_log({path!r})"),
+               "from avatarposer.headset.features import load_tracker_log; load_tracker_log({path!r})"),
         Reader("tracker .npz", "log.npz", _seed_tracker_npz, _tracker_npz_mutate,
                lambda p: load_tracker_log(p, allow_missing=True),
-               "from avatarposer.features import load_tracker_log; load_tracker_log({path!r}, allow_missing=True)"),
+               "from avatarposer.headset.features import load_tracker_log; load_tracker_log({path!r}, allow_missing=True)"),
         Reader("calibration JSON", "calib.json", _seed_calibration, _calibration_mutate, Calibration.load,
-               "from avatarposer.calibration import Calibration; Calibration.load({path!r})"),
+               "from avatarposer.headset.calibration import Calibration; Calibration.load({path!r})"),
         Reader("joint map JSON", "map.json", _seed_joint_map, _joint_map_mutate, _read_joint_map,
-               "from avatarposer.retarget import load_joint_map, retarget_bvh; load_joint_map({path!r}); "
+               "from avatarposer.data.retarget import load_joint_map, retarget_bvh; load_joint_map({path!r}); "
                "retarget_bvh({bvh!r}, joint_map={path!r})",
                names=lambda p: (str(p), str(_JOINT_MAP_BVH[0]))),  # the map, or the BVH it was used on
         Reader("checkpoint", "model.pt", _seed_checkpoint, _checkpoint_mutate, load_checkpoint,
-               "from avatarposer.model import load_checkpoint; load_checkpoint({path!r})"),
+               "from avatarposer.learn.checkpoint import load_checkpoint; load_checkpoint({path!r})"),
         Reader("official .pth", "official.pth", _seed_official, _official_mutate, load_official_state_dict,
-               "from avatarposer.model import load_official_state_dict; load_official_state_dict({path!r})"),
+               "from avatarposer.learn.checkpoint import load_official_state_dict; load_official_state_dict({path!r})"),
         Reader("PHC .pkl", "clip.pkl", _seed_phc, _phc_mutate, lambda p: load_phc(p, trust=True),
                "from sim_eval.export import load_phc; load_phc({path!r}, trust=True)"),
         amass,
         Reader("BVH", "clip.bvh", _seed_bvh, _bvh_mutate, _read_bvh,
-               "from avatarposer.bvh import parse_bvh; from avatarposer.retarget import retarget_bvh; "
+               "from avatarposer.data.bvh import parse_bvh; from avatarposer.data.retarget import retarget_bvh; "
                "parse_bvh({path!r}); retarget_bvh({path!r})"),
         Reader("dataset folder", "ds", _seed_dataset, _dataset_mutate, _read_dataset,
                "import sys; sys.path.insert(0, 'scripts'); import fuzz_readers; fuzz_readers._read_dataset("

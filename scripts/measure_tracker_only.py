@@ -33,16 +33,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from avatarposer.calibration import true_body_scale
-from avatarposer.dataset import fps_override, load_motion_file, parse_fps_overrides
+from avatarposer.evaluate.ground_truth import true_body_scale
+from avatarposer.data.dataset import fps_override, load_motion_file, parse_fps_overrides
 from avatarposer.demo import headset_log
-from avatarposer.features import TrackerSignals, load_tracker_log, save_tracker_log
-from avatarposer.metrics import sequence_metrics
-from avatarposer.model import load_checkpoint
-from avatarposer.motion import DEFAULT_FPS, Motion
-from avatarposer.pipeline import predict_from_trackers
-from avatarposer.resample import motion_at_times
-from avatarposer.synthetic import reproportion_motion
+from avatarposer.headset.features import TrackerSignals, load_tracker_log, save_tracker_log
+from avatarposer.evaluate.metrics import sequence_metrics
+from avatarposer.learn.checkpoint import load_checkpoint
+from avatarposer.data.motion import DEFAULT_FPS, Motion
+from avatarposer.runtime.pipeline import predict_from_trackers
+from avatarposer.headset.resample import motion_at_times
+from avatarposer.data.synthetic import reproportion_motion
 
 BODIES = {"training body": (1.0, 1.0, 1.0), "12% taller": (1.12, 1.05, 0.95), "12% shorter": (0.88, 0.95, 1.05)}
 BODIES.update({f"{'15% taller' if s > 1 else '15% shorter'}, legs x{legs:g}, arms x{arms:g}": (s, legs, arms)

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import torch
 
-from avatarposer.model import model_from_checkpoint, save_weights, smoothing_alpha
+from avatarposer.learn.checkpoint import model_from_checkpoint, save_weights
+from avatarposer.learn.predictor import smoothing_alpha
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("run_checkpoint", type=Path)

@@ -14,10 +14,11 @@ from pathlib import Path
 
 import torch
 
-from avatarposer.features import TrackerSignals
-from avatarposer.metrics import aggregate, sequence_metrics
-from avatarposer.model import load_checkpoint, smoothing_alpha
-from avatarposer.motion import Motion
+from avatarposer.headset.features import TrackerSignals
+from avatarposer.evaluate.metrics import aggregate, sequence_metrics
+from avatarposer.learn.checkpoint import load_checkpoint
+from avatarposer.learn.predictor import smoothing_alpha
+from avatarposer.data.motion import Motion
 
 parser = argparse.ArgumentParser()
 parser.add_argument("checkpoint")

@@ -3,8 +3,8 @@
 :func:`clean_motion` works in four steps (world z-up, metres, floor z = 0):
 
 1. Contacts (:func:`foot_contacts`), from the motion itself, per sole point of
-   :func:`avatarposer.floor.sole_points` (left heel, right heel, left toe, right
-   toe), by the toolkit's contact rule (:class:`avatarposer.contact.ContactRule`)
+   :func:`avatarposer.data.floor.sole_points` (left heel, right heel, left toe, right
+   toe), by the toolkit's contact rule (:class:`avatarposer.data.contact.ContactRule`)
    with this module's values, ``CONTACT_RULE``: a point enters stance when it is
    lower than ``plant_height`` and moves horizontally slower than ``plant_speed``,
    and leaves it when it rises above ``release_height`` or moves faster than
@@ -42,13 +42,13 @@ import mink
 import mujoco
 import numpy as np
 
-from avatarposer.contact import ContactRule, contact_mask
+from avatarposer.data.contact import ContactRule, contact_mask
 from avatarposer.errors import AvatarPoserError
-from avatarposer.features import TrackerSignals
-from avatarposer.floor import sole_points
-from avatarposer.motion import Motion
-from avatarposer.skeleton import JOINT_NAMES, NUM_JOINTS, Skeleton
-from avatarposer.splines import true_runs
+from avatarposer.headset.features import TrackerSignals
+from avatarposer.data.floor import sole_points
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.skeleton import JOINT_NAMES, NUM_JOINTS, Skeleton
+from avatarposer.geometry.splines import true_runs
 from mjcf.humanoid import FOOT_GEOMS, SITE_NAMES, build_humanoid
 
 from .metrics import geom_lowest_heights
@@ -108,10 +108,10 @@ def _frame_times(motion: Motion, signals: TrackerSignals | None) -> np.ndarray:
 
 
 def foot_contacts(points: np.ndarray, times: np.ndarray) -> np.ndarray:
-    """(T, P) bool stance of each sole point, by ``CONTACT_RULE`` (:func:`avatarposer.contact.contact_mask`).
+    """(T, P) bool stance of each sole point, by ``CONTACT_RULE`` (:func:`avatarposer.data.contact.contact_mask`).
 
     Args:
-        points: (T, P, 3) [m] world sole points (z up, floor z = 0), e.g. :func:`avatarposer.floor.sole_points`.
+        points: (T, P, 3) [m] world sole points (z up, floor z = 0), e.g. :func:`avatarposer.data.floor.sole_points`.
         times: (T,) [s] frame times, strictly increasing.
     """
     t, p = points.shape[:2]

@@ -59,7 +59,7 @@ which reads plain pickles) of a dict ``{clip_name: entry}`` in the layout of PHC
 * the subject's skeleton, for building the body without a body model: ``smpl_rest_joints`` (22, 3)
   [m] the rest joints in the SMPL body frame (y up, facing +z), SMPL joint order;
   ``skeleton_offsets`` (22, 3) [m] each joint's rest offset from its parent (row 0 the rest pelvis);
-  ``skeleton_height`` [m] (:attr:`Skeleton.height <avatarposer.skeleton.Skeleton.height>`);
+  ``skeleton_height`` [m] (:attr:`Skeleton.height <avatarposer.geometry.skeleton.Skeleton.height>`);
 * with a body model only: ``beta_fit_residual`` [m] the RMS and ``beta_fit_max_error`` [m] the
   largest distance between the model's fitted rest joints and the skeleton's (both relative to the
   pelvis), ``beta_body_model`` the model file.
@@ -79,12 +79,12 @@ from scipy.spatial.transform import Rotation
 
 import mjcf
 from avatarposer.atomic import atomic_path, write_text
-from avatarposer.body_model import BodyModel, load_body_model
+from avatarposer.data.body_model import BodyModel, load_body_model
 from avatarposer.errors import AvatarPoserError
-from avatarposer.motion import Motion
-from avatarposer.npz import read_npz_headers
-from avatarposer.safe_pickle import TensorUnpickler, UnsafePickleError
-from avatarposer.skeleton import HAND_JOINTS, NEUTRAL_REST_JOINTS, NUM_JOINTS, PARENTS, InputError, Skeleton
+from avatarposer.data.motion import Motion
+from avatarposer.data.npz import read_npz_headers
+from avatarposer.data.safe_pickle import TensorUnpickler, UnsafePickleError
+from avatarposer.geometry.skeleton import HAND_JOINTS, NEUTRAL_REST_JOINTS, NUM_JOINTS, PARENTS, InputError, Skeleton
 from sim_eval.replay import check_motion, motion_to_qpos, qpos_to_motion
 
 FORMATS = ("npz", "h5", "phc", "mjcf")
@@ -342,7 +342,7 @@ def phc_entry(motion: Motion, body_model: BodyModel | str | os.PathLike | None =
 
     ``body_model`` (a :class:`BodyModel` or its ``.npz``, of ``gender``): fit ``beta`` to the motion's
     skeleton with :func:`fit_betas`; without one ``beta`` is zeros and only the skeleton keys carry the
-    subject's body. Raises :class:`~avatarposer.motion.MotionFileError` for motions
+    subject's body. Raises :class:`~avatarposer.data.motion.MotionFileError` for motions
     :func:`sim_eval.replay.check_motion` refuses.
     """
     import torch
@@ -502,7 +502,7 @@ def export_motion(motion: Motion, path: str | os.PathLike, fmt: str | None = Non
 
     ``body_model`` and ``gender`` are for ``phc`` only (:func:`phc_entry`). Motions that
     :func:`sim_eval.replay.check_motion` refuses (non-finite or non-physical values, fewer than
-    ``MIN_FRAMES`` frames) raise :class:`~avatarposer.motion.MotionFileError` before anything is
+    ``MIN_FRAMES`` frames) raise :class:`~avatarposer.data.motion.MotionFileError` before anything is
     written; ``mjcf``, which uses only the skeleton, needs :meth:`Motion.validate` alone.
     """
     path = Path(path)

@@ -4,7 +4,7 @@ Kinematic metrics (from one replay with ``mj_kinematics`` and body-body ``mj_col
 
 * foot skating: horizontal slip speed of the foot geoms (heel and toe)
   while in contact (:func:`contact_windows`). A frame pair is in contact by
-  ``Thresholds.contact_rule`` (the toolkit's :class:`avatarposer.contact.ContactRule`) when
+  ``Thresholds.contact_rule`` (the toolkit's :class:`avatarposer.data.contact.ContactRule`) when
   the geom's lowest point is under ``contact_height`` in both frames AND moves
   vertically slower than ``contact_speed`` between them (a landing or lifting
   foot is not standing); a contact window is ``contact_window`` seconds of
@@ -26,7 +26,7 @@ Kinematic metrics (from one replay with ``mj_kinematics`` and body-body ``mj_col
   Flight (``flight_ratio``) is a frame above the tolerance whose centre of
   mass falls with more than ``free_fall`` g, e.g. a running stride's ballistic
   phase, which is physical; a body hovering at any height is floating.
-* jitter: mean norm of the joints' third time derivative [m/s^3] (``jitter_m_s3``): ``avatarposer.metrics.jitter``
+* jitter: mean norm of the joints' third time derivative [m/s^3] (``jitter_m_s3``): ``avatarposer.evaluate.metrics.jitter``
   of the replayed joints, the definition and aggregation of ``avatarposer eval``'s ``jitter``, which
   reports it in 10^2 m/s^3.
 * self-penetration: contacts deeper than ``penetration_tolerance`` between body
@@ -81,13 +81,13 @@ import mujoco
 import numpy as np
 from scipy.optimize import nnls
 
-from avatarposer.contact import contact_mask
+from avatarposer.data.contact import contact_mask
 from avatarposer.errors import AvatarPoserError
-from avatarposer.metrics import MIN_FRAMES as JITTER_MIN_FRAMES
-from avatarposer.metrics import jerk_per_frame
-from avatarposer.motion import Motion
-from avatarposer.rotations import quaternion_to_matrix_np
-from avatarposer.skeleton import Skeleton
+from avatarposer.evaluate.metrics import MIN_FRAMES as JITTER_MIN_FRAMES
+from avatarposer.evaluate.metrics import jerk_per_frame
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.rotations import quaternion_to_matrix_np
+from avatarposer.geometry.skeleton import Skeleton
 from mjcf.humanoid import FOOT_GEOMS, body_weight, compile_humanoid
 
 from .replay import (CHUNK_FRAMES, NQ_HINGE, Chunk, KinematicReplay, Trajectory, check_motion, chunks,

@@ -47,7 +47,7 @@ import numpy as np
 from mujoco import rollout as _rollout
 
 from avatarposer.errors import AvatarPoserError
-from avatarposer.splines import interpolate_linear
+from avatarposer.geometry.splines import interpolate_linear
 
 from avatarposer.config import check_numbers
 

@@ -98,9 +98,9 @@ import numpy as np  # noqa: E402
 
 import mjcf  # noqa: E402
 from avatarposer.atomic import atomic_path  # noqa: E402
-from avatarposer.heading import heading_angle_np  # noqa: E402
-from avatarposer.motion import Motion  # noqa: E402
-from avatarposer.skeleton import TRACKED_JOINTS  # noqa: E402
+from avatarposer.geometry.heading import heading_angle_np  # noqa: E402
+from avatarposer.data.motion import Motion  # noqa: E402
+from avatarposer.geometry.skeleton import TRACKED_JOINTS  # noqa: E402
 from sim_eval.replay import CHUNK_FRAMES, check_motion, poses_to_qpos  # noqa: E402
 
 LAYOUTS = ("ghost", "side")
@@ -153,7 +153,7 @@ def _build_scene(motion: Motion, reference: Motion | None, layout: str, width: i
 def _heading_azimuth(qpos0: np.ndarray) -> float:
     """MuJoCo camera azimuth [deg] that looks at the front of a body with root quaternion ``qpos0[3:7]``.
 
-    The front is the root's heading (:mod:`avatarposer.heading`; body +z levelled, body +y up).
+    The front is the root's heading (:mod:`avatarposer.geometry.heading`; body +z levelled, body +y up).
     """
     mat = np.empty(9)
     mujoco.mju_quat2Mat(mat, qpos0[3:7])

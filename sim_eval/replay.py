@@ -8,9 +8,9 @@ is SMPL joint ``mjcf.BODY_JOINTS[i + 1]``. Hinge models (``nq = 7 + 21 * 3``)
 hold intrinsic x-y-z Euler angles [rad] per joint instead.
 
 Every motion enters MuJoCo through :func:`motion_to_qpos`, which refuses, with
-a :class:`~avatarposer.motion.MotionFileError`, motions that
-:meth:`Motion.validate <avatarposer.motion.Motion.validate>` refuses (NaN,
-rotation vectors beyond ``avatarposer.skeleton.MAX_ROTVEC_NORM`` rad, positions
+a :class:`~avatarposer.data.motion.MotionFileError`, motions that
+:meth:`Motion.validate <avatarposer.data.motion.Motion.validate>` refuses (NaN,
+rotation vectors beyond ``avatarposer.geometry.skeleton.MAX_ROTVEC_NORM`` rad, positions
 beyond ``MAX_POSITION`` m) and motions of fewer than ``MIN_FRAMES`` frames.
 Commands load files with :func:`load_motion`, whose errors name the file.
 
@@ -29,8 +29,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from avatarposer.errors import AvatarPoserError
-from avatarposer.motion import Motion, MotionFileError
-from avatarposer.skeleton import NUM_JOINTS
+from avatarposer.data.motion import Motion, MotionFileError
+from avatarposer.geometry.skeleton import NUM_JOINTS
 from mjcf.humanoid import BODY_JOINTS, FLOOR_GEOM, JOINT_BODIES
 
 NQ_BALL = 7 + 4 * (NUM_JOINTS - 1)

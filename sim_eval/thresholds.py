@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from avatarposer.contact import ContactRule
+from avatarposer.data.contact import ContactRule
 
 from avatarposer.config import check_numbers
 
@@ -81,7 +81,7 @@ class Thresholds:
 
     @property
     def contact_rule(self) -> ContactRule:
-        """The toolkit's contact rule (:class:`avatarposer.contact.ContactRule`) with these values, as the
+        """The toolkit's contact rule (:class:`avatarposer.data.contact.ContactRule`) with these values, as the
         metrics' contact windows use it: ``contact_height`` and ``contact_speed`` in and out (no
         hysteresis), the speed vertical. Tighter than the pipeline's and the clean-up's rules (3 cm,
         horizontal speed): those find feet to hold or pin, this one decides which feet are *measured*

@@ -75,12 +75,12 @@ from scipy.spatial.transform import Rotation
 
 import mjcf
 from avatarposer.config import check_numbers
-from avatarposer.contact import ContactRule
+from avatarposer.data.contact import ContactRule
 from avatarposer.errors import AvatarPoserError
-from avatarposer.heading import facing_rotations_np
-from avatarposer.motion import Motion
-from avatarposer.skeleton import FOOT_JOINTS, HAND_JOINTS, JOINT_NAMES, KNEE_JOINTS, PELVIS
-from avatarposer.splines import slerp
+from avatarposer.geometry.heading import facing_rotations_np
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.skeleton import FOOT_JOINTS, HAND_JOINTS, JOINT_NAMES, KNEE_JOINTS, PELVIS
+from avatarposer.geometry.splines import slerp
 
 from sim_eval.export import qpos_velocity
 from sim_eval.metrics import geom_lowest_points, inverse_dynamics
@@ -722,7 +722,7 @@ def stitch_motions(motions, blend_seconds: float = 0.5, search_seconds: float = 
     point-cloud alignment of the overlapping frames (:func:`_planar_alignment`,
     planted feet weighted, so the stance foot stays put through the cross-fade);
     its heights are kept. Without overlap (``blend_seconds=0``) its first frame
-    takes the pelvis heading (:func:`avatarposer.heading.facing_rotations_np`) and
+    takes the pelvis heading (:func:`avatarposer.geometry.heading.facing_rotations_np`) and
     horizontal position of the previous clip's last frame. The overlapping
     ``round(blend_seconds * fps)`` frames are cross-faded with weights rising
     linearly from the previous clip to the next (positions linear, joint and root

@@ -109,8 +109,8 @@ def write_motion_dataset(root: Path, frames=(60, 50, 20), test_frames=45, folder
 
     import numpy as np
 
-    from avatarposer.motion import Motion
-    from avatarposer.skeleton import NEUTRAL_REST_JOINTS
+    from avatarposer.data.motion import Motion
+    from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS
 
     (root / folder).mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(0)

@@ -3,9 +3,9 @@ import warnings
 import numpy as np
 import pytest
 
-from avatarposer.amass import (AmassFileError, cross_dataset_split, is_amass_file, load_amass, read_split_list,
+from avatarposer.data.amass import (AmassFileError, cross_dataset_split, is_amass_file, load_amass, read_split_list,
                                subset_files)
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS, PARENTS
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS, PARENTS
 
 
 def write_amass(path, frames=5, width=156, fps_key="mocap_framerate", fps=120.0, gender=np.array("female"),

@@ -1,4 +1,4 @@
-"""avatarposer.protocols and scripts/amass_protocol.sh on a tiny AMASS tree written here."""
+"""avatarposer.evaluate.protocols and scripts/amass_protocol.sh on a tiny AMASS tree written here."""
 import json
 import os
 import subprocess
@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from avatarposer.protocols import (PROTOCOL_2_TEST, PROTOCOL_2_TRAIN, AmassProtocolError, localize_split_list,
+from avatarposer.evaluate.protocols import (PROTOCOL_2_TEST, PROTOCOL_2_TRAIN, AmassProtocolError, localize_split_list,
                                    official_name, subset_folder, table_1, write_protocol_lists)
 from avatarposer.errors import AvatarPoserError
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS, PARENTS
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS, PARENTS
 
 REPO = Path(__file__).resolve().parents[1]
 AUTHORS_ROOT = "/local/home/jiaxjiang/Projects/Datasets/amass"  # the prefix of the official lists' lines
@@ -167,7 +167,7 @@ def test_script_end_to_end(amass_tree, tmp_path):
 
 
 def test_the_old_error_name_warns_and_is_the_new_class():
-    import avatarposer.protocols as protocols
+    import avatarposer.evaluate.protocols as protocols
 
     with pytest.warns(DeprecationWarning, match="AmassProtocolError"):
         assert protocols.ProtocolError is AmassProtocolError

@@ -1,15 +1,15 @@
-"""Training augmentation: each transform does what it claims on real FK (avatarposer/augment.py)."""
+"""Training augmentation: each transform does what it claims on real FK (avatarposer/data/augment.py)."""
 import math
 
 import numpy as np
 import torch
 
-from avatarposer.augment import (NONE, Augmentation, corrupt_trackers, curve_path, interpolate_windows, mirror, rotate_heading,
+from avatarposer.data.augment import (NONE, Augmentation, corrupt_trackers, curve_path, interpolate_windows, mirror, rotate_heading,
                                  scale_bodies, time_warp)
-from avatarposer.fk import forward_kinematics
-from avatarposer.rotations import axis_angle_to_matrix, matrix_to_quaternion
-from avatarposer.skeleton import MIRRORED_JOINTS
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.geometry.fk import forward_kinematics
+from avatarposer.geometry.rotations import axis_angle_to_matrix, matrix_to_quaternion
+from avatarposer.geometry.skeleton import MIRRORED_JOINTS
+from avatarposer.data.synthetic import synthetic_motion
 
 
 def _batch(frames=30):

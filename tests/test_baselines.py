@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 import torch
 
-from avatarposer import baselines
-from avatarposer.features import TrackerSignals
-from avatarposer.rotations import matrix_to_rot6d_np
-from avatarposer.skeleton import Skeleton
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.evaluate import baselines
+from avatarposer.headset.features import TrackerSignals
+from avatarposer.geometry.rotations import matrix_to_rot6d_np
+from avatarposer.geometry.skeleton import Skeleton
+from avatarposer.data.synthetic import synthetic_motion
 
 
 @pytest.fixture(scope="module")

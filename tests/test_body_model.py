@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import scipy.sparse
 
-from avatarposer.body_model import BodyModelError, body_model_path, load_body_model, skeleton_from_smpl_model
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS, PARENTS
+from avatarposer.data.body_model import BodyModelError, body_model_path, load_body_model, skeleton_from_smpl_model
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS, PARENTS
 
 SMPL_PARENTS_24 = (*PARENTS, 20, 21)  # SMPL's 24 joints: the hands hang from the wrists
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from avatarposer.bvh import BvhError, euler_to_matrix, parse_bvh, write_bvh
+from avatarposer.data.bvh import BvhError, euler_to_matrix, parse_bvh, write_bvh
 
 TINY = """HIERARCHY
 ROOT Hips
@@ -173,7 +173,7 @@ def _chain(n: int) -> str:
 def test_deep_hierarchies_parse_in_linear_time_up_to_the_joint_limit(tmp_path, monkeypatch):
     import time
 
-    import avatarposer.bvh as bvh
+    import avatarposer.data.bvh as bvh
 
     assert parse_bvh(_write(tmp_path, _chain(1000), "deep.bvh")).num_joints == 1000
     with pytest.raises(BvhError, match=r"huge\.bvh: line 4002: more than 1000 joints"):
@@ -214,9 +214,9 @@ def test_error_messages_are_capped_at_a_few_hundred_characters(tmp_path, line, p
 
 
 def test_import_refuses_a_root_that_teleports_naming_the_frame(tmp_path):
-    from avatarposer.motion import MotionFileError
-    from avatarposer.retarget import export_bvh, retarget_bvh
-    from avatarposer.synthetic import synthetic_motion
+    from avatarposer.data.motion import MotionFileError
+    from avatarposer.data.retarget import export_bvh, retarget_bvh
+    from avatarposer.data.synthetic import synthetic_motion
 
     walk = synthetic_motion("walk", 1.0, 90.0, seed=0)
     assert retarget_bvh(export_bvh(walk, tmp_path / "walk.bvh"), fps=90).num_frames == 90  # real speeds pass

@@ -10,18 +10,20 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from avatarposer import cli
-from avatarposer.calibration import (GRIP_HEIGHT_ON_FLOOR, HEAD_JOINT_FRACTION, MAX_HEAD_SPEED, SOLE_BELOW_TOE,
-                                     STANDING_HEAD_RATIO, UPRIGHT_HEAD_RATIO, Calibration, CalibrationError, calibrate,
-                                     calibrate_offsets, fit_body, measure_head_ratios, refit_calibration,
-                                     rest_head_height, scale_skeleton, sole_clearance)
-from avatarposer.devices import DEFAULT_OFFSETS, DeviceOffsets, JointOffset, joint_to_device_poses
-from avatarposer.features import TrackerSignals, load_tracker_log, save_tracker_log
-from avatarposer.fk import forward_kinematics_np
-from avatarposer.motion import Motion
-from avatarposer.rotations import axis_angle_to_matrix_np, matrix_to_quaternion_np
-from avatarposer.skeleton import (BODY_TO_WORLD, FOOT_JOINTS, HEAD, LEFT_WRIST, NEUTRAL_REST_JOINTS, PARENTS,
+from avatarposer.evaluate.ground_truth import measure_head_ratios
+from avatarposer.headset.calibration import (GRIP_HEIGHT_ON_FLOOR, HEAD_JOINT_FRACTION, MAX_HEAD_SPEED, SOLE_BELOW_TOE,
+                                             STANDING_HEAD_RATIO, UPRIGHT_HEAD_RATIO, Calibration, CalibrationError,
+                                             calibrate, fit_body, refit_calibration, rest_head_height, scale_skeleton,
+                                             sole_clearance)
+from avatarposer.headset.offsets import calibrate_offsets
+from avatarposer.headset.devices import DEFAULT_OFFSETS, DeviceOffsets, JointOffset, joint_to_device_poses
+from avatarposer.headset.features import TrackerSignals, load_tracker_log, save_tracker_log
+from avatarposer.geometry.fk import forward_kinematics_np
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.rotations import axis_angle_to_matrix_np, matrix_to_quaternion_np
+from avatarposer.geometry.skeleton import (BODY_TO_WORLD, FOOT_JOINTS, HEAD, LEFT_WRIST, NEUTRAL_REST_JOINTS, PARENTS,
                                   RIGHT_WRIST, Skeleton)
-from avatarposer.synthetic import GROUND_CLEARANCE, synthetic_motion
+from avatarposer.data.synthetic import GROUND_CLEARANCE, synthetic_motion
 
 FPS = 60.0
 TRACKERS = (HEAD, LEFT_WRIST, RIGHT_WRIST)
@@ -371,7 +373,7 @@ def test_lost_tracker_frames_are_skipped():
 # ------------------------------------------------------------- real clips ---
 
 def _bvh(bandai_bvh_dir, name: str):
-    from avatarposer.retarget import retarget_bvh
+    from avatarposer.data.retarget import retarget_bvh
 
     return retarget_bvh(next(bandai_bvh_dir.glob(f"*_{name}.bvh")))
 
@@ -471,7 +473,7 @@ def test_fit_body_measures_arms_and_soles_of_a_reproportioned_real_walk(bandai_b
     rotations, the straight-arm frames give the arms within 2.5 %, and the soles meeting the floor
     keep the head-to-sole span within 0.5 %; legs and trunk keep the template's split.
     """
-    from avatarposer.synthetic import reproportion_motion
+    from avatarposer.data.synthetic import reproportion_motion
 
     clip = _bvh(bandai_bvh_dir, "walk_normal_001")
     truth = reproportion_motion(clip, scale, legs, arms)
@@ -521,7 +523,7 @@ def test_fit_body_bent_arms_only_lengthen_and_a_measured_span_is_kept():
 
 
 def test_a_refitted_calibration_is_a_valid_file(tmp_path, bandai_bvh_dir):
-    from avatarposer.synthetic import reproportion_motion
+    from avatarposer.data.synthetic import reproportion_motion
 
     truth = reproportion_motion(_bvh(bandai_bvh_dir, "walk_normal_001"), 1.15, 1.08, 0.92)
     calib = calibrate(TrackerSignals.from_motion(truth), truth.rest_joints / 1.15, require_still=False)

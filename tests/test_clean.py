@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from avatarposer.features import TrackerSignals
-from avatarposer.floor import sole_points
-from avatarposer.skeleton import TRACKED_JOINTS
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.headset.features import TrackerSignals
+from avatarposer.data.floor import sole_points
+from avatarposer.geometry.skeleton import TRACKED_JOINTS
+from avatarposer.data.synthetic import synthetic_motion
 from sim_eval import clean
 from sim_eval.metrics import plausibility_metrics
 
@@ -140,7 +140,8 @@ def test_eval_clean_adds_a_cleaned_row_per_checkpoint(tmp_path):
     import torch
 
     from avatarposer.cli import main
-    from avatarposer.model import build_model, save_weights
+    from avatarposer.learn.networks import build_model
+    from avatarposer.learn.checkpoint import save_weights
 
     torch.manual_seed(0)
     ckpt = save_weights(build_model("default", embed_dim=16, num_layers=1, num_heads=2), tmp_path / "tiny.pt")

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from avatarposer import cli
-from avatarposer.features import TrackerLogError
-from avatarposer.model import check_body_scale
+from avatarposer.headset.features import TrackerLogError
+from avatarposer.learn.predictor import check_body_scale
 
 
 @pytest.fixture

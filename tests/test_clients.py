@@ -35,17 +35,17 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from avatarposer import devices
-from avatarposer.fk import forward_kinematics_np
+from avatarposer.headset import devices
+from avatarposer.geometry.fk import forward_kinematics_np
 from avatarposer.live import protocol
 from avatarposer.live.server import BackgroundServer, LiveServer
-from avatarposer.model import load_checkpoint
-from avatarposer.motion import Motion
-from avatarposer.retarget import UNIT_SCALES, Y_UP_TO_Z_UP, export_bvh
-from avatarposer.rotations import (axis_angle_to_matrix_np, axis_angle_to_quaternion_np, matrix_to_quaternion_np,
+from avatarposer.learn.checkpoint import load_checkpoint
+from avatarposer.data.motion import Motion
+from avatarposer.data.retarget import UNIT_SCALES, Y_UP_TO_Z_UP, export_bvh
+from avatarposer.geometry.rotations import (axis_angle_to_matrix_np, axis_angle_to_quaternion_np, matrix_to_quaternion_np,
                                    quat_wxyz_to_xyzw)
-from avatarposer.skeleton import BODY_TO_WORLD, JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS, Skeleton
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS, Skeleton
+from avatarposer.data.synthetic import synthetic_motion
 
 
 REPO = Path(__file__).resolve().parents[1]

@@ -6,9 +6,9 @@ import math
 import pytest
 
 from avatarposer.config import check_numbers, config_from_dict
-from avatarposer.contact import ContactRule
+from avatarposer.data.contact import ContactRule
 from avatarposer.errors import AvatarPoserError
-from avatarposer.train import TrainConfig
+from avatarposer.learn.train import TrainConfig
 from sim_eval.mpc import MPPIConfig
 from sim_eval.thresholds import Thresholds
 

@@ -1,4 +1,4 @@
-"""Tests of avatarposer.contact: the feet's causal floor contact."""
+"""Tests of avatarposer.data.contact: the feet's causal floor contact."""
 from __future__ import annotations
 
 import dataclasses
@@ -6,11 +6,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from avatarposer.contact import ContactRule, FloorContact, apply_floor_contact, contact_mask, lowest_soles
-from avatarposer.fk import forward_kinematics_np
-from avatarposer.ik import LEGS
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.data.contact import ContactRule, FloorContact, apply_floor_contact, contact_mask, lowest_soles
+from avatarposer.geometry.fk import forward_kinematics_np
+from avatarposer.geometry.ik import LEGS
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS
+from avatarposer.data.synthetic import synthetic_motion
 
 LEG_JOINTS = [*LEGS.upper, *LEGS.middle, *LEGS.end]
 

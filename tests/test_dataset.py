@@ -9,12 +9,12 @@ import warnings
 import numpy as np
 import pytest
 
-from avatarposer import dataset
+from avatarposer.data import dataset
 from avatarposer.cli import main
-from avatarposer.dataset import (DatasetError, build_dataset, load_motion_file, read_dataset_list, read_manifest,
+from avatarposer.data.dataset import (DatasetError, build_dataset, load_motion_file, read_dataset_list, read_manifest,
                                  split_names)
-from avatarposer.motion import Motion
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.data.motion import Motion
+from avatarposer.data.synthetic import synthetic_motion
 
 
 def _clip(path, kind="walk", seed=0, fps=30.0, seconds=0.5):
@@ -427,8 +427,8 @@ def test_a_1_hz_amass_file_is_refused_before_resampling(tmp_path):
 def test_split_by_dataset_writes_leave_one_out_lists(tmp_path):
     """Two sources, two data sets: each clip is labelled with its source; every data set gets test_D.txt
     and train_without_D.txt, and --held-out names the one in test.txt."""
-    from avatarposer.dataset import build_dataset, dataset_name, read_dataset_list
-    from avatarposer.synthetic import synthetic_motion
+    from avatarposer.data.dataset import build_dataset, dataset_name, read_dataset_list
+    from avatarposer.data.synthetic import synthetic_motion
 
     for folder, seeds in (("walks", (0, 1, 2)), ("reaches", (3, 4))):
         (tmp_path / folder).mkdir()
@@ -460,7 +460,7 @@ def test_fps_overrides_read_matching_clips_at_their_true_rate(tmp_path, capsys):
     assert dataset.fps_override("cmu-acrnn-bvh/martial/03.bvh", rules) == 100.0
     assert dataset.fps_override("cmu-acrnn-bvh/notsalsa/01.bvh", rules) is None
     assert dataset.fps_override("indian/04.bvh", rules) is None
-    from avatarposer.retarget import export_bvh
+    from avatarposer.data.retarget import export_bvh
 
     clips = tmp_path / "set"
     motion = synthetic_motion("walk", seconds=1.0, fps=120.0, seed=0)

@@ -17,8 +17,8 @@ import pytest
 import torch
 from conftest import write_motion_dataset
 
-from avatarposer.augment import NONE as NO_AUGMENTATION
-from avatarposer.train import TrainConfig, train
+from avatarposer.data.augment import NONE as NO_AUGMENTATION
+from avatarposer.learn.train import TrainConfig, train
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -21,14 +21,14 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from avatarposer.cli import main
-from avatarposer.dataset import build_dataset, load_motion_file
-from avatarposer.deepmimic import (HUMANOID3D, MAPPED_JOINTS, POSITION_MAP, DeepMimicError, clip_rate,
+from avatarposer.data.dataset import build_dataset, load_motion_file
+from avatarposer.data.deepmimic import (HUMANOID3D, MAPPED_JOINTS, POSITION_MAP, DeepMimicError, clip_rate,
                                    deepmimic_rest_joints, humanoid3d, is_deepmimic_file, load_deepmimic,
                                    load_deepmimic_character, read_deepmimic_frames, save_deepmimic)
-from avatarposer.floor import floor_height, sole_points
-from avatarposer.motion import Motion
-from avatarposer.skeleton import BODY_TO_WORLD, JOINT_NAMES, check_rest_plausible
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.data.floor import floor_height, sole_points
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, JOINT_NAMES, check_rest_plausible
+from avatarposer.data.synthetic import synthetic_motion
 from mjcf import joint_ranges_deg
 
 ARCHIVE = "deepmimic-motions.tar.xz"

@@ -6,8 +6,8 @@ import json
 import numpy as np
 
 from avatarposer.cli import main
-from avatarposer.features import load_tracker_log
-from avatarposer.motion import Motion
+from avatarposer.headset.features import load_tracker_log
+from avatarposer.data.motion import Motion
 
 
 def test_demo_on_a_synthetic_clip_writes_every_output(tmp_path):
@@ -30,9 +30,9 @@ def test_demo_on_a_synthetic_clip_writes_every_output(tmp_path):
     # Calibrated from the log alone: the neutral walker's size, not the training body's. The synthetic
     # walker's soles hover GROUND_CLEARANCE - SOLE_BELOW_TOE (2 cm) above the floor; the calibrated body
     # stands on it (calibration.fit_body), its head as high.
-    from avatarposer.calibration import SOLE_BELOW_TOE, Calibration
-    from avatarposer.skeleton import NEUTRAL_REST_JOINTS
-    from avatarposer.synthetic import GROUND_CLEARANCE
+    from avatarposer.headset.calibration import SOLE_BELOW_TOE, Calibration
+    from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS
+    from avatarposer.data.synthetic import GROUND_CLEARANCE
 
     cal = Calibration.load(out / "calibration.json")
     neutral_span = NEUTRAL_REST_JOINTS[15, 1] - NEUTRAL_REST_JOINTS[[10, 11], 1].min()

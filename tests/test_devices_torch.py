@@ -10,14 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from avatarposer.features import TrackerSignals
-from avatarposer.fk import forward_kinematics
-from avatarposer.ik import refine_arms
-from avatarposer.model import MODEL_NAMES, Predictor, build_model
-from avatarposer.rotations import axis_angle_to_matrix
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS
-from avatarposer.synthetic import synthetic_motion
-from avatarposer.train import TrainConfig, pose_loss, train
+from avatarposer.headset.features import TrackerSignals
+from avatarposer.geometry.fk import forward_kinematics
+from avatarposer.geometry.ik import refine_arms
+from avatarposer.learn.networks import MODEL_NAMES, build_model
+from avatarposer.learn.predictor import Predictor
+from avatarposer.geometry.rotations import axis_angle_to_matrix
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS
+from avatarposer.data.synthetic import synthetic_motion
+from avatarposer.learn.train import TrainConfig, pose_loss, train
 
 SMALL = dict(embed_dim=32, num_heads=4, ff_dim=64)
 ACCELERATORS = [pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA")),
@@ -102,7 +103,7 @@ def test_prediction_on_the_device_matches_the_cpu(device, name):
 
 @pytest.mark.parametrize("device", ACCELERATORS)
 def test_faithful_streaming_runs_on_the_device(device):
-    from avatarposer.streaming import StreamingPoser
+    from avatarposer.runtime.streaming import StreamingPoser
 
     torch.manual_seed(0)
     predictor = Predictor(build_model("avatarposer", 3, **SMALL))
@@ -127,7 +128,7 @@ def test_training_runs_on_the_device(tmp_path, device):
 
 
 def test_autocast_uses_bf16_on_the_cpu_only_where_it_is_native():
-    from avatarposer.train import autocast, cpu_has_fast_bf16
+    from avatarposer.learn.train import autocast, cpu_has_fast_bf16
     with autocast(torch.device("cpu"), bf16=True):
         dtype = (torch.ones(2, 2) @ torch.ones(2, 2)).dtype
     assert dtype == (torch.bfloat16 if cpu_has_fast_bf16() else torch.float32)

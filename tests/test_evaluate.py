@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from avatarposer import evaluate
-from avatarposer.baselines import GRUBaseline, PureIK
+from avatarposer.evaluate import runner as evaluate
+from avatarposer.evaluate.baselines import GRUBaseline, PureIK
 from avatarposer.cli import main
-from avatarposer.metrics import aggregate
-from avatarposer.motion import Motion
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.evaluate.metrics import aggregate
+from avatarposer.data.motion import Motion
+from avatarposer.data.synthetic import synthetic_motion
 
 
 class _GroundTruthPredictor:
@@ -104,7 +104,8 @@ def test_cli_baselines_end_to_end(dataset, tmp_path):
 
 
 def test_cli_checkpoint(dataset, tmp_path):
-    from avatarposer.model import build_model, save_weights
+    from avatarposer.learn.networks import build_model
+    from avatarposer.learn.checkpoint import save_weights
 
     torch.manual_seed(0)
     ckpt = save_weights(build_model("default", embed_dim=16, num_layers=1, num_heads=2), tmp_path / "tiny.pt")
@@ -228,9 +229,10 @@ def test_cli_leave_one_data_set_out_table(tmp_path, capsys):
     """``--leave-one-out D=CKPT``: each checkpoint scored on its left-out data set's list only."""
     import torch
 
-    from avatarposer.dataset import build_dataset
-    from avatarposer.model import build_model, save_weights
-    from avatarposer.synthetic import synthetic_motion
+    from avatarposer.data.dataset import build_dataset
+    from avatarposer.learn.networks import build_model
+    from avatarposer.learn.checkpoint import save_weights
+    from avatarposer.data.synthetic import synthetic_motion
 
     for folder, kind, seeds in (("walks", "walk", (0, 1)), ("reaches", "reach", (2, 3, 4))):
         (tmp_path / folder).mkdir()

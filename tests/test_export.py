@@ -14,9 +14,9 @@ from scipy.spatial.transform import Rotation
 
 import mjcf
 from avatarposer.cli import main
-from avatarposer.body_model import load_body_model
-from avatarposer.motion import Motion, MotionFileError
-from avatarposer.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS, PARENTS, Skeleton
+from avatarposer.data.body_model import load_body_model
+from avatarposer.data.motion import Motion, MotionFileError
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS, PARENTS, Skeleton
 from sim_eval import export
 from sim_eval.replay import motion_to_qpos
 

@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from avatarposer.features import (FEATURE_DIM, TrackerLogError, TrackerSignals, feature_slices, load_tracker_log,
+from avatarposer.headset.features import (FEATURE_DIM, TrackerLogError, TrackerSignals, feature_slices, load_tracker_log,
                                   motion_features, nominal_fps, num_inputs_of, save_tracker_log, tracked_joints,
                                   tracker_features)
-from avatarposer.motion import Motion
-from avatarposer.rotations import axis_angle_to_matrix_np, matrix_to_rot6d_np
-from avatarposer.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.rotations import axis_angle_to_matrix_np, matrix_to_rot6d_np
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
 
 IDENTITY_6D = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
 
@@ -102,8 +102,8 @@ def test_bad_inputs():
 def test_tracker_logs_round_trip_and_name_their_problems(tmp_path):
     import pytest
 
-    from avatarposer.features import TrackerLogError, TrackerSignals, load_tracker_log, save_tracker_log
-    from avatarposer.synthetic import synthetic_motion
+    from avatarposer.headset.features import TrackerLogError, TrackerSignals, load_tracker_log, save_tracker_log
+    from avatarposer.data.synthetic import synthetic_motion
 
     signals = TrackerSignals.from_motion(synthetic_motion("reach", seconds=1.0))
     for suffix in (".csv", ".npz"):
@@ -126,7 +126,7 @@ def test_tracker_logs_round_trip_and_name_their_problems(tmp_path):
 # ------------------------------------------------------------ tracker logs ---
 
 def _reach_signals(seconds=1.0, fps=60.0) -> TrackerSignals:
-    from avatarposer.synthetic import synthetic_motion
+    from avatarposer.data.synthetic import synthetic_motion
 
     return TrackerSignals.from_motion(synthetic_motion("reach", seconds=seconds, fps=fps))
 
@@ -385,7 +385,7 @@ def test_inf_is_an_error_even_with_allow_missing(tmp_path):
 
 
 def test_tracker_signals_refuse_scaled_or_mirrored_rotations():
-    from avatarposer.features import TrackerSignals, is_rotation
+    from avatarposer.headset.features import TrackerSignals, is_rotation
 
     rot = np.broadcast_to(np.eye(3), (4, 3, 3, 3)).copy()
     pos = np.zeros((4, 3, 3))
@@ -429,7 +429,7 @@ def test_a_head_lost_then_found_elsewhere_is_no_teleport(tmp_path):
 
 
 def test_frame_and_size_caps(tmp_path, monkeypatch):
-    import avatarposer.features as features
+    import avatarposer.headset.features as features
 
     save_tracker_log(_reach_signals(0.2), tmp_path / "log.csv")  # 12 rows
     monkeypatch.setattr(features, "MAX_FRAMES", 10)
@@ -471,7 +471,7 @@ def test_csv_fast_reader_agrees_with_the_row_by_row_one(tmp_path):
 
 
 def test_tracker_log_messages_are_capped(tmp_path):
-    from avatarposer.skeleton import MAX_MESSAGE_CHARS
+    from avatarposer.geometry.skeleton import MAX_MESSAGE_CHARS
 
     lines = _csv_lines(tmp_path)
     for name, text in (("header.csv", "x" * 100_000 + "\n" + "\n".join(lines[1:])),
@@ -490,7 +490,7 @@ def test_nominal_fps_of_two_unequal_intervals_is_their_median():
 
 @pytest.mark.parametrize("chunk", [4, 5, 1 << 16])
 def test_csv_read_in_chunks_names_the_same_line(tmp_path, monkeypatch, chunk):
-    import avatarposer.features as features
+    import avatarposer.headset.features as features
 
     monkeypatch.setattr(features, "_CSV_CHUNK_ROWS", chunk)  # chunk 4: rows 1-4 | 5-8 | 9-12, row 5 opens one
     lines = _csv_lines(tmp_path)

@@ -1,9 +1,9 @@
 import numpy as np
 import torch
 
-from avatarposer.fk import forward_kinematics, forward_kinematics_np, tree_fk
-from avatarposer.rotations import axis_angle_to_matrix_np
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS, PARENTS
+from avatarposer.geometry.fk import forward_kinematics, forward_kinematics_np, tree_fk
+from avatarposer.geometry.rotations import axis_angle_to_matrix_np
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS, PARENTS
 
 
 def _chain_reference(local, trans, rest):

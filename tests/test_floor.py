@@ -3,9 +3,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from avatarposer.floor import MIN_STANCE_FRAMES, STANCE_SPEED, floor_height, place_on_floor, sole_points
-from avatarposer.motion import Motion
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.data.floor import MIN_STANCE_FRAMES, STANCE_SPEED, floor_height, place_on_floor, sole_points
+from avatarposer.data.motion import Motion
+from avatarposer.data.synthetic import synthetic_motion
 
 
 def _lowest_sole(motion: Motion) -> tuple[np.ndarray, np.ndarray]:
@@ -105,7 +105,7 @@ def test_single_frame_and_two_frame_motions(standing):
 
 @pytest.mark.shared
 def test_real_clip_is_put_on_the_floor_unless_keep_height(bandai_bvh_dir):
-    from avatarposer.retarget import retarget_bvh
+    from avatarposer.data.retarget import retarget_bvh
 
     path = next(bandai_bvh_dir.glob("*_walk_normal_001.bvh"))
     kept = retarget_bvh(path, fps=30.0, keep_height=True)
@@ -122,7 +122,7 @@ def test_real_clip_is_put_on_the_floor_unless_keep_height(bandai_bvh_dir):
 def test_planted_feet_lie_flat_and_a_tilted_sole_reads_as_its_height_difference():
     """``planted_heel_toe_difference``: ~0 for flat feet; turning both ankles toe-up by 4 deg lifts the toe's sole
     point above the heel's by about the foot's length times sin(4 deg), and those frames still read as planted."""
-    from avatarposer.floor import planted_heel_toe_difference, planted_mask
+    from avatarposer.data.floor import planted_heel_toe_difference, planted_mask
     from scipy.spatial.transform import Rotation
 
     flat = synthetic_motion("reach", seconds=3.0, seed=1)
@@ -143,7 +143,7 @@ def test_planted_feet_lie_flat_and_a_tilted_sole_reads_as_its_height_difference(
 
 
 def test_level_planted_feet_levels_a_tilted_sole_and_keeps_every_joint():
-    from avatarposer.floor import level_planted_feet, planted_heel_toe_difference
+    from avatarposer.data.floor import level_planted_feet, planted_heel_toe_difference
     from scipy.spatial.transform import Rotation
 
     flat = synthetic_motion("reach", seconds=3.0, seed=1)

@@ -29,21 +29,21 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from avatarposer.amass import AmassFileError, load_amass
-from avatarposer.body_model import BodyModelError, load_body_model
-from avatarposer.bvh import MAX_OFFSET, BvhError, parse_bvh
-from avatarposer.calibration import Calibration, CalibrationError
-from avatarposer.dataset import DatasetError, build_dataset, read_dataset_list, read_manifest
-from avatarposer.devices import DEFAULT_OFFSETS
-from avatarposer.features import TrackerLogError, TrackerSignals, load_tracker_log, save_tracker_log
-from avatarposer.model import (AvatarPoser, CheckpointError, build_model, checkpoint_state, load_checkpoint,
-                               load_official_state_dict)
-from avatarposer.motion import Motion, MotionFileError
-from avatarposer.retarget import RetargetError, export_bvh, load_joint_map, retarget_bvh
-from avatarposer.skeleton import (FPS_RANGE, HEAD, JOINT_NAMES, MAX_BVH_JOINTS, MAX_FRAMES, MAX_MESSAGE_CHARS,
+from avatarposer.data.amass import AmassFileError, load_amass
+from avatarposer.data.body_model import BodyModelError, load_body_model
+from avatarposer.data.bvh import MAX_OFFSET, BvhError, parse_bvh
+from avatarposer.headset.calibration import Calibration, CalibrationError
+from avatarposer.data.dataset import DatasetError, build_dataset, read_dataset_list, read_manifest
+from avatarposer.headset.devices import DEFAULT_OFFSETS
+from avatarposer.headset.features import TrackerLogError, TrackerSignals, load_tracker_log, save_tracker_log
+from avatarposer.learn.networks import AvatarPoser, build_model
+from avatarposer.learn.checkpoint import CheckpointError, checkpoint_state, load_checkpoint, load_official_state_dict
+from avatarposer.data.motion import Motion, MotionFileError
+from avatarposer.data.retarget import RetargetError, export_bvh, load_joint_map, retarget_bvh
+from avatarposer.geometry.skeleton import (FPS_RANGE, HEAD, JOINT_NAMES, MAX_BVH_JOINTS, MAX_FRAMES, MAX_MESSAGE_CHARS,
                                   MAX_POSITION, MAX_REST_COORD, MAX_ROOT_SPEED, MAX_ROTVEC_NORM, NEUTRAL_REST_JOINTS,
                                   PARENTS, check_rest_plausible, check_root_speed)
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.data.synthetic import synthetic_motion
 from sim_eval.export import ExportFileError, export_phc, load_phc
 
 # One file per example, overwritten: the fixture's folder serves all examples. No example database: it
@@ -305,7 +305,7 @@ def _log_signals(seed: int, frames: int = 4) -> TrackerSignals:
     rng = np.random.default_rng(seed)
     q = rng.normal(size=(frames, 3, 4))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    from avatarposer.rotations import quaternion_to_matrix_np
+    from avatarposer.geometry.rotations import quaternion_to_matrix_np
 
     return TrackerSignals(quaternion_to_matrix_np(q), rng.normal(0, 1, (frames, 3, 3)), (15, 20, 21), 60.0)
 

@@ -5,11 +5,15 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from avatarposer import baselines, calibration, heading
-from avatarposer.features import TrackerSignals, tracker_features
-from avatarposer.model import head_heading
-from avatarposer.rotations import matrix_to_quaternion_np
-from avatarposer.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS, TRACKED_JOINTS
+from avatarposer.evaluate import baselines
+
+from avatarposer.headset import calibration
+
+from avatarposer.geometry import heading
+from avatarposer.headset.features import TrackerSignals, tracker_features
+from avatarposer.learn.networks import head_heading
+from avatarposer.geometry.rotations import matrix_to_quaternion_np
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS, TRACKED_JOINTS
 
 YAW = 0.7  # [rad] the rest pose turned left about world z
 

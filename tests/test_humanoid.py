@@ -9,10 +9,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import mjcf
-from avatarposer.body_model import BodyModel
-from avatarposer.floor import foot_end_points, sole_points
-from avatarposer.motion import Motion
-from avatarposer.skeleton import BODY_TO_WORLD, JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS, Skeleton, foot_shape
+from avatarposer.data.body_model import BodyModel
+from avatarposer.data.floor import foot_end_points, sole_points
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS, Skeleton, foot_shape
 from avatarposer.cli import mjcf as cli
 from mjcf.humanoid import (CONTROL_RATES_HZ, DE_LEVA_SEGMENTS, DEFAULT_MASS_KG, STANDING_POSES, body_mass_fractions,
                            joint_ranges_deg, pose_qpos)
@@ -301,7 +301,7 @@ def test_cli_errors(tmp_path):
     (NEUTRAL_REST_JOINTS * 6, r"rest skeleton is 9\.08 m tall, outside 0\.5-2\.6 m"),  # was an 8.3 m, 2.1 t humanoid
 ])
 def test_a_skeleton_that_is_no_body_is_refused_before_mujoco(rest, message):
-    from avatarposer.skeleton import SkeletonError
+    from avatarposer.geometry.skeleton import SkeletonError
 
     with pytest.raises(SkeletonError, match=r"^odd\.npz: " + message):
         mjcf.build_humanoid(Skeleton(rest, "odd.npz"))
@@ -372,7 +372,7 @@ def rigs(bandai_bvh_dir, shared_dir, tmp_path_factory) -> dict[str, tuple[Motion
     acRNN (Daz rig): the acRNN skeleton, imported with no flags, under the Bandai walk's rotations (its
     clips are dances). DeepMimic: humanoid3d's own walk.
     """
-    from avatarposer.dataset import load_motion_file
+    from avatarposer.data.dataset import load_motion_file
 
     folder = tmp_path_factory.mktemp("rigs")
     walk = load_motion_file(bandai_bvh_dir / "dataset-2_walk_normal_001.bvh", 30)
@@ -393,7 +393,7 @@ def rigs(bandai_bvh_dir, shared_dir, tmp_path_factory) -> dict[str, tuple[Motion
 
 def _on_skeleton(walk: Motion, rest: np.ndarray) -> Motion:
     """``walk``'s joint rotations on the skeleton ``rest``, its root moved so the feet start on the floor."""
-    from avatarposer.floor import place_on_floor
+    from avatarposer.data.floor import place_on_floor
 
     return place_on_floor(Motion(walk.poses, walk.trans, rest, walk.fps, walk.source))
 

@@ -1,15 +1,16 @@
-"""Tests of avatarposer.ik: two-bone arm IK and the official Adam refinement."""
+"""Tests of avatarposer.geometry.ik: two-bone arm IK and the official Adam refinement."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
 
-from avatarposer.fk import forward_kinematics
-from avatarposer.ik import ARM_JOINTS, ELBOWS, MAX_BASE_SWING, SHOULDERS, refine_arms, rotation_between, two_bone_ik
-from avatarposer.rotations import axis_angle_to_matrix, matrix_to_axis_angle
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS, Skeleton
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.geometry.fk import forward_kinematics
+from avatarposer.geometry.ik import (ARM_JOINTS, ELBOWS, MAX_BASE_SWING, SHOULDERS, refine_arms, rotation_between,
+                                     two_bone_ik)
+from avatarposer.geometry.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS, Skeleton
+from avatarposer.data.synthetic import synthetic_motion
 
 
 REST = torch.tensor(NEUTRAL_REST_JOINTS)

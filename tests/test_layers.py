@@ -5,6 +5,8 @@
 * No library module imports the CLI layer.
 * No import cycles among the project's modules, lazy imports inside functions included.
 * ``argparse`` only in ``avatarposer/cli/`` (``scripts/`` and ``benchmarks/`` are not scanned).
+* The core's rooms sit on floors (``FLOORS``, as ``avatarposer/__init__.py`` lists them): a module imports
+  only from its own room or a room on a lower floor, never one above.
 """
 from __future__ import annotations
 
@@ -16,6 +18,19 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("avatarposer", "mjcf", "sim_eval")
 CLI = "avatarposer.cli"
+# The core's rooms, lowest floor first: a room imports only from its own floor and those below.
+FLOORS = (
+    ("avatarposer.errors", "avatarposer.config", "avatarposer.atomic", "avatarposer._moved"),
+    ("avatarposer.geometry",),
+    ("avatarposer.data",),
+    ("avatarposer.headset",),
+    ("avatarposer.evaluate",),
+    ("avatarposer.learn",),
+    ("avatarposer.runtime",),
+    ("avatarposer.live",),
+    ("avatarposer.demo", "avatarposer.view"),
+    ("avatarposer.cli", "avatarposer.__main__"),
+)
 
 
 def _module_name(path: Path) -> str:
@@ -127,8 +142,8 @@ def _offenders(modules, bad_import) -> list[str]:
 
 def test_the_scan_sees_lazy_imports():
     """The scan finds imports inside functions, and resolves relative ones."""
-    found = {name for name, _, _ in imports("avatarposer.baselines")}
-    assert "avatarposer.ik" in found and "torch" in found  # ``from .ik import refine_arms`` sits in a function
+    found = {name for name, _, _ in imports("avatarposer.evaluate.baselines")}
+    assert "avatarposer.geometry.ik" in found and "torch" in found  # ``from .ik import refine_arms`` sits in a function
     assert {"avatarposer.cli.demo", "avatarposer.cli.train"} <= set(MODULES)
 
 
@@ -147,6 +162,24 @@ def test_libraries_never_import_the_cli_layer():
 def test_argparse_only_in_the_cli_layer():
     bad = _offenders([m for m in MODULES if not _in(m, CLI)], lambda name: _in(name, "argparse"))
     assert not bad, "argparse outside avatarposer/cli/ (move the parser there):\n" + "\n".join(bad)
+
+
+def floor_of(module: str) -> int | None:
+    """The floor (index into ``FLOORS``) of a core module, or None outside the core (and for the package root)."""
+    return next((i for i, rooms in enumerate(FLOORS) if any(_in(module, room) for room in rooms)), None)
+
+
+def test_every_core_module_has_a_floor():
+    core = [m for m in MODULES if _in(m, "avatarposer") and m != "avatarposer"]
+    assert not [m for m in core if floor_of(m) is None], "add these modules' room to FLOORS"
+
+
+def test_rooms_import_only_from_their_floor_or_below():
+    graph = _graph()
+    bad = [_where(m, *graph[m][t]) + f"  (floor {floor_of(m)} imports floor {floor_of(t)})"
+           for m in graph if floor_of(m) is not None for t in graph[m]
+           if floor_of(t) is not None and floor_of(t) > floor_of(m)]
+    assert not bad, "an import runs back up the floors (see FLOORS):\n" + "\n".join(sorted(bad))
 
 
 def test_no_import_cycles():

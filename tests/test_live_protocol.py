@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from avatarposer import devices
-from avatarposer.fk import forward_kinematics_np
+from avatarposer.headset import devices
+from avatarposer.geometry.fk import forward_kinematics_np
 from avatarposer.live import protocol
 from avatarposer.live.protocol import Calibrate, Frame, Hello, ProtocolError, Reset, parse_message
-from avatarposer.rotations import axis_angle_to_matrix_np
-from avatarposer.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
+from avatarposer.geometry.rotations import axis_angle_to_matrix_np
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
 
 POSE = {"position": {"x": 0.1, "y": 1.6, "z": -0.2}, "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
 

@@ -7,15 +7,17 @@ import numpy as np
 import pytest
 import torch
 
-from avatarposer import devices
+from avatarposer.headset import devices
 from avatarposer.cli import main as cli_main
-from avatarposer.features import TrackerSignals, load_tracker_log, save_tracker_log
+from avatarposer.headset.features import TrackerSignals, load_tracker_log, save_tracker_log
 from avatarposer.live.replay import _lost_after_resampling, prepare_frames, reference_metrics, replay_log
 from avatarposer.live.server import BackgroundServer, LiveServer
-from avatarposer.metrics import sequence_metrics
-from avatarposer.model import Predictor, build_model, load_checkpoint
-from avatarposer.rotations import quat_xyzw_to_wxyz, quaternion_to_matrix_np
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.evaluate.metrics import sequence_metrics
+from avatarposer.learn.predictor import Predictor
+from avatarposer.learn.networks import build_model
+from avatarposer.learn.checkpoint import load_checkpoint
+from avatarposer.geometry.rotations import quat_xyzw_to_wxyz, quaternion_to_matrix_np
+from avatarposer.data.synthetic import synthetic_motion
 
 
 @pytest.fixture(scope="module")

@@ -12,17 +12,19 @@ import pytest
 import torch
 from websockets.asyncio.client import connect
 
-from avatarposer import devices
-from avatarposer.calibration import Calibration, rest_head_height
+from avatarposer.headset import devices
+from avatarposer.headset.calibration import Calibration, rest_head_height
 from avatarposer.cli import main as cli_main
-from avatarposer.features import TrackerSignals
+from avatarposer.headset.features import TrackerSignals
 from avatarposer.live import protocol
 from avatarposer.live.server import BackgroundServer, LiveServer, RemoteHostError, check_host, is_loopback
-from avatarposer.model import Predictor, build_model
-from avatarposer.motion import Motion
-from avatarposer.rotations import axis_angle_to_matrix_np, matrix_to_quaternion_np, quat_wxyz_to_xyzw, quat_xyzw_to_wxyz
-from avatarposer.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.learn.predictor import Predictor
+from avatarposer.learn.networks import build_model
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.rotations import (axis_angle_to_matrix_np, matrix_to_quaternion_np, quat_wxyz_to_xyzw,
+                                            quat_xyzw_to_wxyz)
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
+from avatarposer.data.synthetic import synthetic_motion
 
 TIMEOUT = 30.0  # [s] per reply: generous for a shared CPU; never a timing assertion
 
@@ -504,7 +506,7 @@ def test_server_needs_a_three_input_model():
 
 
 def test_listeners_get_the_avatars_joints_of_every_pose(predictor):
-    from avatarposer.fk import forward_kinematics_np
+    from avatarposer.geometry.fk import forward_kinematics_np
 
     seen = []
     times, pos, quat = _walk_frames(0.2)
@@ -599,7 +601,7 @@ def test_serve_command_runs_with_a_calibration_file_and_vmc(tmp_path, predictor)
     from pythonosc.osc_bundle import OscBundle
 
     from avatarposer.live import vmc
-    from avatarposer.model import load_checkpoint
+    from avatarposer.learn.checkpoint import load_checkpoint
 
     shipped = load_checkpoint("default").training_rest_joints
     cal = Calibration(floor_z=0.0, head_height=1.5, height=1.7, arm_span=None, body_scale=0.95,
@@ -782,7 +784,7 @@ def test_calibrate_right_after_reset_is_answered_without_frames(server):
 
 def test_hello_streams_share_one_inference_session(server):
     """A hello builds no new onnxruntime session (150-200 ms each, which stalled every other client)."""
-    from avatarposer.streaming import StreamingPoser
+    from avatarposer.runtime.streaming import StreamingPoser
 
     a = StreamingPoser(server.server.predictor, server.server.template_rest)
     b = StreamingPoser(server.server.predictor, server.server.template_rest)

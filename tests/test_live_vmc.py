@@ -14,13 +14,14 @@ from pythonosc.dispatcher import Dispatcher
 from pythonosc.osc_server import ThreadingOSCUDPServer
 from scipy.spatial.transform import Rotation
 
-from avatarposer import devices
-from avatarposer.fk import forward_kinematics_np
+from avatarposer.headset import devices
+from avatarposer.geometry.fk import forward_kinematics_np
 from avatarposer.live import vmc
 from avatarposer.live.server import BackgroundServer, LiveServer
-from avatarposer.model import Predictor, build_model
-from avatarposer.rotations import axis_angle_to_matrix_np
-from avatarposer.skeleton import JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS
+from avatarposer.learn.predictor import Predictor
+from avatarposer.learn.networks import build_model
+from avatarposer.geometry.rotations import axis_angle_to_matrix_np
+from avatarposer.geometry.skeleton import JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS
 
 
 # The T-pose facing Unity's forward (+z = world +y): body +x (left) -> world -x, +y (up) -> +z, +z -> +y.
@@ -345,12 +346,12 @@ def test_vmcp_reads_the_servers_stream_as_the_forward_kinematics_of_its_poses(vm
     of the server's pose replies in Unity axes, and turn as the joints do."""
     from websockets.sync.client import connect
 
-    from avatarposer.features import TrackerSignals
+    from avatarposer.headset.features import TrackerSignals
     from avatarposer.live import protocol
-    from avatarposer.model import load_checkpoint
-    from avatarposer.rotations import matrix_to_quaternion_np, quat_wxyz_to_xyzw
-    from avatarposer.skeleton import Skeleton
-    from avatarposer.synthetic import synthetic_motion
+    from avatarposer.learn.checkpoint import load_checkpoint
+    from avatarposer.geometry.rotations import matrix_to_quaternion_np, quat_wxyz_to_xyzw
+    from avatarposer.geometry.skeleton import Skeleton
+    from avatarposer.data.synthetic import synthetic_motion
 
     predictor = load_checkpoint("default")
     signals = TrackerSignals.from_motion(synthetic_motion("walk", seconds=0.3, fps=60.0,

@@ -34,17 +34,17 @@ from websockets.asyncio.server import serve
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect as sync_connect
 
-from avatarposer import devices
-from avatarposer.calibration import Calibration
-from avatarposer.features import TrackerSignals
-from avatarposer.fk import forward_kinematics_np
+from avatarposer.headset import devices
+from avatarposer.headset.calibration import Calibration
+from avatarposer.headset.features import TrackerSignals
+from avatarposer.geometry.fk import forward_kinematics_np
 from avatarposer.live import tls
 from avatarposer.live.replay import ReplayFrames, prepare_frames, replay_frames
 from avatarposer.live.server import BackgroundServer, LiveServer
 from avatarposer.live.xr import CONTENT_SECURITY_POLICY, xr_http_handler
-from avatarposer.model import load_checkpoint
-from avatarposer.retarget import retarget_bvh
-from avatarposer.rotations import axis_angle_to_matrix_np
+from avatarposer.learn.checkpoint import load_checkpoint
+from avatarposer.data.retarget import retarget_bvh
+from avatarposer.geometry.rotations import axis_angle_to_matrix_np
 
 REPO = Path(__file__).resolve().parents[1]
 IWER_VERSION = "2.5.0"  # scripts/test.sh pins the same

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from avatarposer import metrics
-from avatarposer.motion import Motion
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS
+from avatarposer.evaluate import metrics
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS
 
 
 def _motion(t=20, fps=60.0, seed=0):

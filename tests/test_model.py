@@ -1,4 +1,4 @@
-"""Tests of avatarposer.model: networks, official weights, checkpoints, causal prediction."""
+"""Tests of avatarposer.learn (networks, checkpoint, predictor): networks, official weights, checkpoints, causal prediction."""
 from __future__ import annotations
 
 import argparse
@@ -9,14 +9,15 @@ import pytest
 import torch
 from torch import nn
 
-from avatarposer import model as model_module
+from avatarposer.learn import checkpoint as checkpoint_module, networks, predictor as predictor_module
 from avatarposer.cli import convert_official
-from avatarposer.features import TrackerSignals, tracker_features
-from avatarposer.model import (AvatarPoser, CausalAvatarPoser, CheckpointError, Predictor, build_model,
-                               load_checkpoint, load_official_state_dict, save_weights)
-from avatarposer.motion import Motion
-from avatarposer.rotations import matrix_to_axis_angle
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS
+from avatarposer.headset.features import TrackerSignals, tracker_features
+from avatarposer.learn.networks import AvatarPoser, CausalAvatarPoser, build_model
+from avatarposer.learn.checkpoint import CheckpointError, load_checkpoint, load_official_state_dict, save_weights
+from avatarposer.learn.predictor import Predictor
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.rotations import matrix_to_axis_angle
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS
 
 
 SMALL = dict(embed_dim=32, num_heads=4, ff_dim=64)
@@ -160,7 +161,7 @@ def test_faithful_prediction_follows_the_original_test_protocol():
     with torch.no_grad():
         for t in (0, 10, 38, 39, 40, 68):
             root, body = net(f[None, max(0, t - 39):t + 1])  # growing prefix, then the last 40 frames
-            expected = model_module.pose_from_6d(root, body)[0]
+            expected = networks.pose_from_6d(root, body)[0]
             torch.testing.assert_close(out[t], expected, rtol=0, atol=1e-5)
 
 
@@ -216,10 +217,10 @@ def test_four_input_models_track_the_pelvis_too(name):
 
 
 def test_root_from_head_recovers_the_global_orientation():
-    from avatarposer.features import motion_features
-    from avatarposer.model import root_from_head
-    from avatarposer.rotations import matrix_to_rot6d
-    from avatarposer.synthetic import synthetic_motion
+    from avatarposer.headset.features import motion_features
+    from avatarposer.learn.networks import root_from_head
+    from avatarposer.geometry.rotations import matrix_to_rot6d
+    from avatarposer.data.synthetic import synthetic_motion
 
     motion = synthetic_motion("turn", seconds=1.0)
     local = torch.as_tensor(motion.local_rotmats()[1:])
@@ -231,8 +232,8 @@ def test_root_from_head_recovers_the_global_orientation():
 
 
 def test_rotation_smoother_is_a_causal_low_pass():
-    from avatarposer.model import RotationSmoother, smoothing_alpha
-    from avatarposer.rotations import axis_angle_to_matrix_np
+    from avatarposer.learn.predictor import RotationSmoother, smoothing_alpha
+    from avatarposer.geometry.rotations import axis_angle_to_matrix_np
 
     alpha = smoothing_alpha(0.25, 1.0)
     still = np.broadcast_to(axis_angle_to_matrix_np(np.full((22, 3), 0.3)), (5, 22, 3, 3))
@@ -253,10 +254,10 @@ def test_shipped_default_model_loads_and_is_trained():
     """The packaged weights: the causal 3-input model, small enough to ship, a plausible walk from head and hands."""
     from importlib.resources import files
 
-    from avatarposer.metrics import sequence_metrics
-    from avatarposer.synthetic import synthetic_motion
+    from avatarposer.evaluate.metrics import sequence_metrics
+    from avatarposer.data.synthetic import synthetic_motion
 
-    asset = files("avatarposer") / "assets" / model_module.DEFAULT_CHECKPOINT
+    asset = files("avatarposer") / "assets" / checkpoint_module.DEFAULT_CHECKPOINT
     assert asset.is_file() and asset.stat().st_size < 25e6
     predictor = load_checkpoint("default")
     assert isinstance(predictor.model, CausalAvatarPoser) and predictor.num_inputs == 3
@@ -269,13 +270,13 @@ def test_shipped_default_model_loads_and_is_trained():
 
 def test_resolve_device_and_a_predictor_on_it(tmp_path):
     expected = "cuda" if torch.cuda.is_available() else "mps" if torch.backends.mps.is_available() else "cpu"
-    assert model_module.resolve_device("auto").type == expected
-    assert model_module.resolve_device("cpu") == torch.device("cpu")
+    assert predictor_module.resolve_device("auto").type == expected
+    assert predictor_module.resolve_device("cpu") == torch.device("cpu")
     with pytest.raises(ValueError, match="unknown device 'tpu'; choose one of auto, cpu, cuda, mps"):
-        model_module.resolve_device("tpu")
+        predictor_module.resolve_device("tpu")
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="device 'cuda': CUDA is not available"):
-            model_module.resolve_device("cuda")
+            predictor_module.resolve_device("cuda")
     path = save_weights(_small("default"), tmp_path / "m.pt")
     predictor = load_checkpoint(path, device="auto")
     assert predictor.device.type == expected and next(predictor.model.parameters()).device.type == expected

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from avatarposer.motion import Motion, MotionFileError
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS
+from avatarposer.data.motion import Motion, MotionFileError
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS
 
 
 def _motion(frames=6, fps=30.0, seed=0):
@@ -119,8 +119,8 @@ RESAMPLED_JITTER_RATIO = 1.5
 @pytest.mark.shared
 @pytest.mark.parametrize("name", ["walk_normal_001", "run_active_001", "wave-both-hands_normal_001"])
 def test_resampling_real_mocap_to_60fps_adds_little_jitter(bandai_bvh_dir, name):
-    from avatarposer.metrics import jitter
-    from avatarposer.retarget import retarget_bvh
+    from avatarposer.evaluate.metrics import jitter
+    from avatarposer.data.retarget import retarget_bvh
 
     native = retarget_bvh(next(bandai_bvh_dir.glob(f"*_{name}.bvh")), fps=30.0)  # the file's own frames
     at60 = native.resample(60.0)

@@ -1,4 +1,4 @@
-"""Tests of avatarposer.npz: array headers read and checked before any .npz member is loaded."""
+"""Tests of avatarposer.data.npz: array headers read and checked before any .npz member is loaded."""
 from __future__ import annotations
 
 import io
@@ -9,11 +9,11 @@ import zipfile
 import numpy as np
 import pytest
 
-from avatarposer.amass import AmassFileError, load_amass
-from avatarposer.features import TrackerLogError, load_tracker_log
-from avatarposer.motion import Motion, MotionFileError
-from avatarposer.npz import MAX_ARRAY_BYTES, MAX_MEMBERS, NpyHeader, read_npz_headers
-from avatarposer.skeleton import MAX_FRAMES, NEUTRAL_REST_JOINTS
+from avatarposer.data.amass import AmassFileError, load_amass
+from avatarposer.headset.features import TrackerLogError, load_tracker_log
+from avatarposer.data.motion import Motion, MotionFileError
+from avatarposer.data.npz import MAX_ARRAY_BYTES, MAX_MEMBERS, NpyHeader, read_npz_headers
+from avatarposer.geometry.skeleton import MAX_FRAMES, NEUTRAL_REST_JOINTS
 from sim_eval.export import ExportFileError, load_npz
 
 

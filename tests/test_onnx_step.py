@@ -1,4 +1,4 @@
-"""Tests of avatarposer.onnx_step: the exported step graph, run by onnxruntime, equals the torch model."""
+"""Tests of avatarposer.learn.onnx_step: the exported step graph, run by onnxruntime, equals the torch model."""
 from __future__ import annotations
 
 import json
@@ -11,13 +11,15 @@ import pytest
 import torch
 
 from avatarposer import cli
-from avatarposer.features import TrackerSignals, tracker_features
-from avatarposer.model import Predictor, build_model, load_checkpoint, save_weights
-from avatarposer.motion import Motion
-from avatarposer.onnx_step import (OnnxStep, OnnxStepError, cache_shape, export_step_onnx, input_names,
+from avatarposer.headset.features import TrackerSignals, tracker_features
+from avatarposer.learn.predictor import Predictor
+from avatarposer.learn.networks import build_model
+from avatarposer.learn.checkpoint import load_checkpoint, save_weights
+from avatarposer.data.motion import Motion
+from avatarposer.learn.onnx_step import (OnnxStep, OnnxStepError, cache_shape, export_step_onnx, input_names,
                                    output_names, read_metadata, session_options, step_graph)
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS
+from avatarposer.data.synthetic import synthetic_motion
 
 
 FP32_TOLERANCE = 1e-4  # rotation-matrix entries, fp32 graph vs torch

@@ -1,4 +1,4 @@
-"""Tests of avatarposer.pipeline: tracker input alone, any rate, a user of unknown size."""
+"""Tests of avatarposer.runtime.pipeline: tracker input alone, any rate, a user of unknown size."""
 from __future__ import annotations
 
 import dataclasses
@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 
 from avatarposer.demo import headset_log
-from avatarposer.contact import lowest_soles
-from avatarposer.features import TrackerSignals, load_tracker_log, save_tracker_log
-from avatarposer.metrics import sequence_metrics
-from avatarposer.model import load_checkpoint
-from avatarposer.motion import Motion
-from avatarposer.pipeline import predict_from_trackers
-from avatarposer.resample import motion_at_times
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS
-from avatarposer.synthetic import reproportion_motion, synthetic_motion
+from avatarposer.data.contact import lowest_soles
+from avatarposer.headset.features import TrackerSignals, load_tracker_log, save_tracker_log
+from avatarposer.evaluate.metrics import sequence_metrics
+from avatarposer.learn.checkpoint import load_checkpoint
+from avatarposer.data.motion import Motion
+from avatarposer.runtime.pipeline import predict_from_trackers
+from avatarposer.headset.resample import motion_at_times
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS
+from avatarposer.data.synthetic import reproportion_motion, synthetic_motion
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_prediction_comes_back_at_the_log_timestamps_with_the_trackers_met(predi
 def test_a_real_clip_on_a_taller_body_from_its_csv_alone(predictor, bandai_bvh_dir, tmp_path):
     """Real mocap re-posed on a body 12 % taller with longer legs: the calibrated tracker-only
     prediction is far better than posing the log on the neutral skeleton, and stands on the floor."""
-    from avatarposer.retarget import retarget_bvh
+    from avatarposer.data.retarget import retarget_bvh
 
     clip = retarget_bvh(next(bandai_bvh_dir.glob("*_walk_normal_001.bvh")), fps=60)
     gt = reproportion_motion(clip, 1.12, legs=1.05, arms=0.95)
@@ -80,7 +80,7 @@ def test_a_real_clip_on_a_taller_body_from_its_csv_alone(predictor, bandai_bvh_d
 
 
 def test_a_given_calibration_is_used_as_is(predictor, tmp_path):
-    from avatarposer.calibration import calibrate, scale_arms
+    from avatarposer.headset.calibration import calibrate, scale_arms
 
     gt = synthetic_motion("crouch", seconds=3, seed=3)
     standing = synthetic_motion("reach", seconds=2, seed=3)
@@ -108,8 +108,9 @@ def test_a_stooped_real_performer_on_a_taller_body_is_refitted(predictor, bandai
     2 % short and the arms 7 % long; refitted to the network's poses (soles on the floor, straight arms),
     the head-to-sole span is within 1 %, the legs are measurably closer and the arms within 2.5 %; the
     MPJPE is within 1.15x the true skeleton's."""
-    from avatarposer.calibration import calibrate, rest_head_height, true_body_scale
-    from avatarposer.retarget import retarget_bvh
+    from avatarposer.headset.calibration import calibrate, rest_head_height
+    from avatarposer.evaluate.ground_truth import true_body_scale
+    from avatarposer.data.retarget import retarget_bvh
 
     clip = retarget_bvh(next(bandai_bvh_dir.glob("*_raise-up-right-hand_exhausted_001.bvh")), fps=60)
     gt = reproportion_motion(clip, 1.12, legs=1.05, arms=0.95)

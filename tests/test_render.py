@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from avatarposer.motion import Motion
-from avatarposer.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
 from sim_eval import render
 
 REPO = Path(__file__).resolve().parents[1]
@@ -130,7 +130,7 @@ def test_renders_when_mujoco_was_imported_first_without_mujoco_gl(tmp_path):
     """MuJoCo alone would pick GLFW (needs a display); importing sim_eval.render afterwards still renders."""
     motion = tmp_path / "m.npz"
     _clip(num_frames=2).save(motion)
-    script = ("import mujoco, sys; from avatarposer.motion import Motion; from sim_eval.render import render_motion; "
+    script = ("import mujoco, sys; from avatarposer.data.motion import Motion; from sim_eval.render import render_motion; "
               "print(render_motion(Motion.load(sys.argv[1]), sys.argv[2], width=64, height=48).num_frames)")
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
     env["PYTHONPATH"] = str(REPO)

@@ -5,10 +5,10 @@ import torch
 from scipy.spatial.transform import Rotation
 
 import mjcf
-from avatarposer.fk import forward_kinematics
-from avatarposer.motion import Motion, MotionFileError
-from avatarposer.rotations import axis_angle_to_matrix
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS
+from avatarposer.geometry.fk import forward_kinematics
+from avatarposer.data.motion import Motion, MotionFileError
+from avatarposer.geometry.rotations import axis_angle_to_matrix
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS
 from sim_eval.replay import (KinematicReplay, check_motion, chunks, load_motion, motion_to_qpos, poses_to_qpos,
                              qpos_to_motion, replay_kinematics)
 

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from avatarposer.bvh import parse_bvh, write_bvh
-from avatarposer.floor import planted_heel_toe_difference
-from avatarposer.motion import Motion
-from avatarposer.retarget import UNIT_SCALES, bvh_global_positions, detect_joint_map, retarget_bvh
-from avatarposer.rotations import geodesic_angle_np
-from avatarposer.skeleton import BODY_TO_WORLD, JOINT_NAMES, PARENTS, joint_range_excess_deg
+from avatarposer.data.bvh import parse_bvh, write_bvh
+from avatarposer.data.floor import planted_heel_toe_difference
+from avatarposer.data.motion import Motion
+from avatarposer.data.retarget import UNIT_SCALES, bvh_global_positions, detect_joint_map, retarget_bvh
+from avatarposer.geometry.rotations import geodesic_angle_np
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, JOINT_NAMES, PARENTS, joint_range_excess_deg
 
 ORDERS = tuple("".join(p) for p in itertools.permutations("XYZ"))
 HEAD, WRISTS, TOES = 15, (20, 21), (10, 11)

@@ -2,12 +2,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from avatarposer.features import TrackerSignals, load_tracker_log, save_tracker_log
-from avatarposer.motion import Motion
-from avatarposer.resample import GAP_SECONDS, motion_at_times, resample_tracker_signals
-from avatarposer.rotations import geodesic_angle_np
-from avatarposer.splines import locate, slerp
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.headset.features import TrackerSignals, load_tracker_log, save_tracker_log
+from avatarposer.data.motion import Motion
+from avatarposer.headset.resample import GAP_SECONDS, motion_at_times, resample_tracker_signals
+from avatarposer.geometry.rotations import geodesic_angle_np
+from avatarposer.geometry.splines import locate, slerp
+from avatarposer.data.synthetic import synthetic_motion
 
 DENSE = 720  # [Hz] synthetic ground truth; 60, 72, 90, 120 and 30 Hz are every k-th frame of it
 
@@ -80,7 +80,7 @@ def test_jittered_90hz_log_resamples_to_the_true_60hz_signals():
 
 
 def _real_clip(bandai_bvh_dir, name):
-    from avatarposer.retarget import retarget_bvh
+    from avatarposer.data.retarget import retarget_bvh
 
     return retarget_bvh(next(bandai_bvh_dir.glob(f"*_{name}.bvh")), fps=30.0)  # the file's own 30 Hz frames
 

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from avatarposer import retarget
-from avatarposer.bvh import parse_bvh, write_bvh
-from avatarposer.motion import Motion
-from avatarposer.retarget import (RetargetError, bvh_global_positions, calibrate_tpose, detect_joint_map,
+from avatarposer.data import retarget
+from avatarposer.data.bvh import parse_bvh, write_bvh
+from avatarposer.data.motion import Motion
+from avatarposer.data.retarget import (RetargetError, bvh_global_positions, calibrate_tpose, detect_joint_map,
                                   export_bvh, load_joint_map, repair_impossible_rotations, retarget_bvh)
-from avatarposer.rotations import geodesic_angle_np, matrix_to_axis_angle_np
-from avatarposer.skeleton import (BODY_TO_WORLD, HINGE_FLEXION_AXES, JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS,
+from avatarposer.geometry.rotations import geodesic_angle_np, matrix_to_axis_angle_np
+from avatarposer.geometry.skeleton import (BODY_TO_WORLD, HINGE_FLEXION_AXES, JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS,
                                   Skeleton, joint_range_excess_deg)
 
 CMU_NAMES = {
@@ -376,8 +376,8 @@ def test_malformed_joint_map_files_raise_retarget_errors(tmp_path):
 def test_acrnn_daz_clips_import_with_no_flags_within_the_joint_ranges(acrnn_bvh_dir):
     """The acRNN CMU clips (Daz rig: hip, abdomen, chest, neck, head, l/rShldr, ...; two spine segments, no toe
     joint) import with no flags; ``fps_in`` reads the salsa clip at its true 60 Hz (its header says 120)."""
-    from avatarposer.floor import planted_heel_toe_difference
-    from avatarposer.skeleton import joint_range_excess_deg
+    from avatarposer.data.floor import planted_heel_toe_difference
+    from avatarposer.geometry.skeleton import joint_range_excess_deg
 
     for clip, fps_in in (("martial/05.bvh", None), ("salsa/03.bvh", 60.0)):
         path = acrnn_bvh_dir / clip
@@ -398,7 +398,7 @@ def test_acrnn_daz_clips_import_with_no_flags_within_the_joint_ranges(acrnn_bvh_
 
 
 def _walk_local():
-    from avatarposer.synthetic import synthetic_motion
+    from avatarposer.data.synthetic import synthetic_motion
 
     walk = synthetic_motion("walk", seconds=2.0, fps=60.0)
     return walk.local_rotmats(), walk.rest_joints

@@ -3,7 +3,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from avatarposer import rotations as R
+from avatarposer.geometry import rotations as R
 
 DTYPES = (torch.float32, torch.float64)
 

@@ -1,4 +1,4 @@
-"""Tests of avatarposer.safe_pickle: arrays and containers load, anything that could run code is refused."""
+"""Tests of avatarposer.data.safe_pickle: arrays and containers load, anything that could run code is refused."""
 from __future__ import annotations
 
 import os
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.sparse
 
-from avatarposer.safe_pickle import UnsafePickleError, load_pickle, npz_object_array
+from avatarposer.data.safe_pickle import UnsafePickleError, load_pickle, npz_object_array
 
 
 def test_arrays_and_containers_round_trip(tmp_path):

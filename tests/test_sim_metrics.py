@@ -10,10 +10,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 import mjcf
-from avatarposer.metrics import JERK_UNIT, position_metrics
-from avatarposer.motion import Motion, MotionFileError
-from avatarposer.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.evaluate.metrics import JERK_UNIT, position_metrics
+from avatarposer.data.motion import Motion, MotionFileError
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
+from avatarposer.data.synthetic import synthetic_motion
 from avatarposer.cli import sim_eval as cli
 from sim_eval.metrics import (DYNAMIC_KEYS, KINEMATIC_KEYS, evaluate_plausibility, geom_lowest_heights,
                               geom_lowest_points, humanoid_for, plausibility_metrics)
@@ -339,7 +339,7 @@ def test_chunked_metrics_equal_the_whole_clip(chunk):
 
 @pytest.mark.shared
 def test_chunked_metrics_equal_the_whole_clip_on_real_mocap(bandai_bvh_dir):
-    from avatarposer.retarget import retarget_bvh
+    from avatarposer.data.retarget import retarget_bvh
 
     motion = retarget_bvh(next(bandai_bvh_dir.glob("*_run_active_001.bvh")))
     whole = evaluate_plausibility(motion, chunk_frames=motion.num_frames)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from avatarposer import skeleton as S
+from avatarposer.geometry import skeleton as S
 
 
 def test_tree_is_topologically_ordered_and_matches_names():

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from avatarposer.splines import MIN_SPLINE_SAMPLES, interpolate_positions, interpolate_rotations, locate, slerp
+from avatarposer.geometry.splines import MIN_SPLINE_SAMPLES, interpolate_positions, interpolate_rotations, locate, slerp
 
 DELTA = 1e-5  # [s] finite-difference step around a knot
 
@@ -94,7 +94,7 @@ def test_slerp_takes_the_short_way():
 
 
 def test_true_runs_are_the_half_open_ranges_of_true():
-    from avatarposer.splines import true_runs
+    from avatarposer.geometry.splines import true_runs
 
     assert true_runs(np.array([True, True, False, True, False, False, True])) == [(0, 2), (3, 4), (6, 7)]
     assert true_runs(np.zeros(4, bool)) == [] and true_runs(np.ones(3, bool)) == [(0, 3)]

@@ -1,4 +1,4 @@
-"""Tests of avatarposer.streaming: frame-by-frame prediction equals offline prediction."""
+"""Tests of avatarposer.runtime.streaming: frame-by-frame prediction equals offline prediction."""
 from __future__ import annotations
 
 import math
@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from avatarposer.features import TrackerSignals
-from avatarposer.model import Predictor, build_model
-from avatarposer.motion import Motion
-from avatarposer.skeleton import NEUTRAL_REST_JOINTS
-from avatarposer.streaming import StreamingPoser
+from avatarposer.headset.features import TrackerSignals
+from avatarposer.learn.predictor import Predictor
+from avatarposer.learn.networks import build_model
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS
+from avatarposer.runtime.streaming import StreamingPoser
 
 
 def _motion(frames=70, seed=0) -> Motion:
@@ -97,7 +98,7 @@ def test_streaming_rejects_bad_input():
 
 
 def test_streaming_with_output_smoothing_equals_offline_prediction():
-    from avatarposer.model import smoothing_alpha
+    from avatarposer.learn.predictor import smoothing_alpha
 
     predictor = _predictor("default")
     predictor.smoothing = smoothing_alpha(0.3, 0.6)
@@ -113,8 +114,8 @@ def test_streaming_with_output_smoothing_equals_offline_prediction():
 
 # ------------------------------------------------------------------ push: real devices ---
 
-from avatarposer.rotations import matrix_to_quaternion_np  # noqa: E402
-from avatarposer.streaming import HOLD_SECONDS, STATUSES  # noqa: E402
+from avatarposer.geometry.rotations import matrix_to_quaternion_np  # noqa: E402
+from avatarposer.runtime.streaming import HOLD_SECONDS, STATUSES  # noqa: E402
 
 
 def _device_frames(frames=90, fps=60.0, seed=0):
@@ -142,7 +143,7 @@ def test_push_clean_stream_is_ok_and_matches_step():
     out = _push_all(StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none"), times, pos, quat)
     assert out[0].status == "reset" and all(o.status == "ok" for o in out[1:]), [o.message for o in out if o.status != "ok"]
     stepper = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none")
-    from avatarposer.rotations import quaternion_to_matrix_np
+    from avatarposer.geometry.rotations import quaternion_to_matrix_np
 
     stepped = [stepper.step(quaternion_to_matrix_np(q), p) for q, p in zip(quat, pos)]
     # push primes its first frame with zero velocity: one extra cached frame, whose influence fades
@@ -228,7 +229,7 @@ def test_push_recentre_resets_and_follows_the_new_frame():
     assert out[45].status == "reset" and "recentre" in out[45].message
     assert all(o.status == "ok" for o in out[46:])
     # The avatar follows: its head ends where the head tracker is.
-    from avatarposer.fk import forward_kinematics_np
+    from avatarposer.geometry.fk import forward_kinematics_np
 
     head = forward_kinematics_np(out[-1].local_rotmats[None], out[-1].trans[None], NEUTRAL_REST_JOINTS)[0][0, 15]
     np.testing.assert_allclose(head, moved_pos[-1, 0], atol=1e-6)
@@ -301,7 +302,7 @@ def test_body_scale_feeds_the_network_the_training_size():
 
 def test_shipped_model_streams_int8_close_to_fp32():
     """The default int8 ONNX step follows the fp32 one on the shipped model (held-out MPJPE +0.001 cm)."""
-    from avatarposer.model import load_checkpoint
+    from avatarposer.learn.checkpoint import load_checkpoint
 
     predictor = load_checkpoint("default")
     times, pos, quat = _device_frames(90)
@@ -313,7 +314,7 @@ def test_shipped_model_streams_int8_close_to_fp32():
 def test_push_between_grid_frames_does_not_lag():
     """A 90 Hz frame halfway between two 60 Hz grid frames gets the pose carried on at its rate:
     much closer to the halfway pose than the newest grid frame's pose is."""
-    from avatarposer.model import load_checkpoint
+    from avatarposer.learn.checkpoint import load_checkpoint
     from scipy.spatial.transform import Rotation, Slerp
 
     predictor = load_checkpoint("default")
@@ -351,7 +352,7 @@ def test_step_refuses_unclean_frames_without_touching_the_stream():
 def test_push_runs_a_bounded_number_of_grid_frames_whatever_the_times(first):
     """Grid frames are computed from the times, never counted up to them: a gap of a million frames,
     a huge start time (where 1/60 s added no longer changes the number) or a denormal all return."""
-    from avatarposer.streaming import MAX_TICKS_PER_FRAME
+    from avatarposer.runtime.streaming import MAX_TICKS_PER_FRAME
 
     predictor = _predictor("default")
     stream = StreamingPoser(predictor, NEUTRAL_REST_JOINTS, quantize="none")

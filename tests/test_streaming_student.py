@@ -5,11 +5,12 @@ import importlib.resources
 
 import numpy as np
 
-from avatarposer.features import TrackerSignals
-from avatarposer.model import STREAMING_CHECKPOINT, CausalAvatarPoser, load_checkpoint
-from avatarposer.skeleton import Skeleton
-from avatarposer.streaming import StreamingPoser
-from avatarposer.synthetic import synthetic_motion
+from avatarposer.headset.features import TrackerSignals
+from avatarposer.learn.checkpoint import STREAMING_CHECKPOINT, load_checkpoint
+from avatarposer.learn.networks import CausalAvatarPoser
+from avatarposer.geometry.skeleton import Skeleton
+from avatarposer.runtime.streaming import StreamingPoser
+from avatarposer.data.synthetic import synthetic_motion
 
 
 def _signals(frames=70) -> TrackerSignals:

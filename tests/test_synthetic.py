@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from avatarposer.skeleton import BODY_TO_WORLD, FOOT_JOINTS, HEAD, Skeleton
-from avatarposer.synthetic import GROUND_CLEARANCE, KINDS, synthetic_motion
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, FOOT_JOINTS, HEAD, Skeleton
+from avatarposer.data.synthetic import GROUND_CLEARANCE, KINDS, synthetic_motion
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,8 @@ from scipy.spatial.transform import Rotation
 
 import mjcf
 from avatarposer.cli import main
-from avatarposer.motion import Motion, MotionFileError
-from avatarposer.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
+from avatarposer.data.motion import Motion, MotionFileError
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS
 from sim_eval import mpc, tracking
 from sim_eval.metrics import geom_lowest_points
 from sim_eval.replay import motion_to_qpos, replay_kinematics
@@ -39,7 +39,7 @@ def _standing(seconds=1.0, fps=30.0, lift=0.0) -> Motion:
 
 @pytest.fixture(scope="module")
 def real_walk(bandai_bvh_dir) -> Motion:
-    from avatarposer.retarget import retarget_bvh
+    from avatarposer.data.retarget import retarget_bvh
 
     return retarget_bvh(next(bandai_bvh_dir.glob("*_walk_normal_001.bvh")))
 
@@ -175,7 +175,7 @@ def _blocks(ref: "tracking._Reference") -> dict[str, np.ndarray]:
 def test_targets_in_chunks_equal_the_whole_motion():
     """Blocks of 7 frames give the targets of one block: out-of-range elbows refitted continuously across the
     chunks (the refit of a jump compares with the frame before, in the previous chunk), support torques."""
-    from avatarposer.synthetic import synthetic_motion
+    from avatarposer.data.synthetic import synthetic_motion
 
     walk = synthetic_motion("walk", seconds=1.0)
     poses = walk.poses.copy()
@@ -271,7 +271,7 @@ def test_stitched_walk_is_continuous_and_aligned():
 
 def test_stitch_without_a_blend_cuts_inside_both_clips():
     """``--blend 0`` with a search once indexed one frame past the end of the first clip."""
-    from avatarposer.synthetic import synthetic_motion
+    from avatarposer.data.synthetic import synthetic_motion
 
     a, b = synthetic_motion("walk", seconds=1.0, seed=0), synthetic_motion("walk", seconds=1.0, seed=1)
     cut, begin = tracking._transition(a, b, 0, 20)
@@ -301,7 +301,7 @@ def test_stitch_cuts_where_the_gait_phases_match(real_walk):
 @pytest.mark.shared
 def test_stitch_keeps_the_stance_foot_planted_through_the_seam(bandai_walk_pair_dir):
     """Two real walks: aligned on their planted feet, the seam skates no more than the clips do."""
-    from avatarposer.retarget import retarget_bvh
+    from avatarposer.data.retarget import retarget_bvh
     from sim_eval.metrics import evaluate_plausibility
 
     a, b = (retarget_bvh(next(bandai_walk_pair_dir.glob(f"*_walk_normal_{k}.bvh"))) for k in ("004", "005"))
@@ -352,7 +352,8 @@ def test_eval_track_reports_prediction_and_ground_truth_per_clip(tmp_path, capsy
     """``eval --physics --track``: each clip's prediction and its ground truth tracked, per clip and overall."""
     import torch
 
-    from avatarposer.model import build_model, save_weights
+    from avatarposer.learn.networks import build_model
+    from avatarposer.learn.checkpoint import save_weights
 
     torch.manual_seed(0)
     ckpt = save_weights(build_model("default", embed_dim=16, num_layers=1, num_heads=2), tmp_path / "tiny.pt")

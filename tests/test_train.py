@@ -1,4 +1,4 @@
-"""Tests of avatarposer.train: config, data windows, loss, checkpoints and resume."""
+"""Tests of avatarposer.learn.train: config, data windows, loss, checkpoints and resume."""
 from __future__ import annotations
 
 import argparse
@@ -9,14 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-from avatarposer import train as train_module
+from avatarposer.learn import train as train_module
 from avatarposer.cli import train as train_cli
 from conftest import write_motion_dataset
-from avatarposer.model import CheckpointError, build_model, load_checkpoint
-from avatarposer.features import motion_features
-from avatarposer.motion import Motion
-from avatarposer.rotations import matrix_to_rot6d
-from avatarposer.train import ABLATIONS, MotionWindows, TrainConfig, pose_loss, train
+from avatarposer.learn.checkpoint import CheckpointError, load_checkpoint
+from avatarposer.learn.networks import build_model
+from avatarposer.headset.features import motion_features
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.rotations import matrix_to_rot6d
+from avatarposer.learn.train import ABLATIONS, MotionWindows, TrainConfig, pose_loss, train
 
 
 def _dataset(tmp_path, frames=(60, 50, 20), test_frames=45):
@@ -184,9 +185,9 @@ def test_ablations_change_what_is_trained():
 
 
 def test_pelvis_regression_ablation_places_the_root_from_its_own_head():
-    from avatarposer.features import TrackerSignals
-    from avatarposer.model import Predictor
-    from avatarposer.synthetic import synthetic_motion
+    from avatarposer.headset.features import TrackerSignals
+    from avatarposer.learn.predictor import Predictor
+    from avatarposer.data.synthetic import synthetic_motion
 
     torch.manual_seed(0)
     model = build_model("default", 3, regress_pelvis=True, embed_dim=32, num_heads=4, ff_dim=64)
@@ -204,8 +205,8 @@ def test_pelvis_regression_ablation_places_the_root_from_its_own_head():
 
 
 def test_resume_of_a_refused_checkpoint_is_a_checkpoint_error(tmp_path):
-    from avatarposer.model import CheckpointError
-    from avatarposer.train import CHECKPOINT_FILE, resume_config
+    from avatarposer.learn.checkpoint import CheckpointError
+    from avatarposer.learn.train import CHECKPOINT_FILE, resume_config
 
     torch.save(5, tmp_path / CHECKPOINT_FILE)
     with pytest.raises(CheckpointError, match=r"ckpt\.pt: holds a int, not a checkpoint dict"):

@@ -20,8 +20,8 @@ from PIL import Image
 from scipy.spatial.transform import Rotation
 
 from avatarposer import view
-from avatarposer.motion import Motion
-from avatarposer.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS, TRACKED_JOINTS
+from avatarposer.data.motion import Motion
+from avatarposer.geometry.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS, TRACKED_JOINTS
 
 REPO = Path(__file__).resolve().parents[1]
 WIDTH, HEIGHT = 1200, 800
@@ -98,7 +98,7 @@ def test_live_view_draws_only_the_newest_pose_at_most_30_hz():
 
 def test_motion_view_frame_play_pause_and_errors():
     motion = _walk()
-    with pytest.raises(view.ViewInputError, match="motion must be an avatarposer.motion.Motion, got ndarray"):
+    with pytest.raises(view.ViewInputError, match="motion must be an avatarposer.data.motion.Motion, got ndarray"):
         view.MotionView(np.zeros((3, 22, 3)), port=0)
     with pytest.raises(view.ViewInputError, match="port must be an integer in"):
         view.MotionView(motion, port=70000)

@@ -14,7 +14,7 @@ import math
 import os
 
 from ..errors import AvatarPoserError
-from ..skeleton import clip_text
+from ..geometry.skeleton import clip_text
 
 MAX_SEED = 2**32 - 1  # numpy's legacy seeding and most RNGs take 32-bit seeds
 # Processes or threads of one command: more than 4 per core only adds switching (at least 4, at most 64).

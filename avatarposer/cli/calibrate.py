@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..calibration import (HEAD_HEIGHT_RANGE, HEAD_JOINT_FRACTION, MAX_HEAD_SPEED, MAX_HEAD_TILT_DEG, MAX_WRIST_SPEED,
+from ..headset.calibration import (HEAD_HEIGHT_RANGE, HEAD_JOINT_FRACTION, MAX_HEAD_SPEED, MAX_HEAD_TILT_DEG, MAX_WRIST_SPEED,
                            TPOSE_MAX_ELEVATION_DEG, Calibration, calibrate, rest_head_height)
-from ..skeleton import MAX_POSITION
+from ..geometry.skeleton import MAX_POSITION
 from ._types import float_in, positive_float
 
 _FLOOR_HOW = {"controller": "a controller lying on the floor", "given": "--floor", "height": "from --height",
@@ -57,11 +57,11 @@ def template_rest_joints(template: str) -> tuple[np.ndarray, float | None, str]:
     """(22,3) rest joints [m], the template's standing head height [m] (None when unknown) and a name
     for ``--template``: 'default' (the shipped model's training body) or a motion .npz."""
     if template == "default":
-        from ..model import load_checkpoint
+        from ..learn.checkpoint import load_checkpoint
 
         predictor = load_checkpoint("default")
         return predictor.training_rest_joints, predictor.training_head_height, "the default model's training body"
-    from ..motion import Motion
+    from ..data.motion import Motion
 
     return Motion.load(template).rest_joints, None, str(template)
 
@@ -94,7 +94,7 @@ def _report(calib: Calibration, template_name: str, template_rest: np.ndarray) -
 
 
 def run_command(args: argparse.Namespace) -> int:
-    from ..features import load_tracker_log
+    from ..headset.features import load_tracker_log
 
     signals = load_tracker_log(args.log)
     rest, head_height, name = template_rest_joints(args.template)

@@ -1,14 +1,14 @@
 """``avatarposer convert-official avatarposer.pth OUT.pt``: official AvatarPoser weights as a checkpoint.
 
-:func:`avatarposer.model.load_official_state_dict` reads the official ``.pth``;
-:func:`avatarposer.model.save_weights` writes a checkpoint that ``--checkpoint`` loads.
+:func:`avatarposer.learn.checkpoint.load_official_state_dict` reads the official ``.pth``;
+:func:`avatarposer.learn.checkpoint.save_weights` writes a checkpoint that ``--checkpoint`` loads.
 """
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from ..model import load_official_state_dict, save_weights
+from ..learn.checkpoint import load_official_state_dict, save_weights
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:

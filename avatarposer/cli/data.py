@@ -1,18 +1,18 @@
 """``avatarposer data import|export|build``: single motions in and out, and motion data sets.
 
-The work is done by :mod:`avatarposer.dataset` (:func:`~avatarposer.dataset.load_motion_file`,
-:func:`~avatarposer.dataset.build_dataset`), :func:`avatarposer.retarget.export_bvh` and
-:func:`avatarposer.deepmimic.save_deepmimic`.
+The work is done by :mod:`avatarposer.data.dataset` (:func:`~avatarposer.data.dataset.load_motion_file`,
+:func:`~avatarposer.data.dataset.build_dataset`), :func:`avatarposer.data.retarget.export_bvh` and
+:func:`avatarposer.data.deepmimic.save_deepmimic`.
 """
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from ..dataset import SPLITS, build_dataset, load_motion_file, parse_fps_overrides
+from ..data.dataset import SPLITS, build_dataset, load_motion_file, parse_fps_overrides
 from ..errors import AvatarPoserError
-from ..motion import DEFAULT_FPS, Motion
-from ..skeleton import FPS_RANGE
+from ..data.motion import DEFAULT_FPS, Motion
+from ..geometry.skeleton import FPS_RANGE
 from ._types import MAX_PROCESSES, float_in, fraction, positive_int, seed
 
 _FPS_HELP = f"output frame rate [Hz] (default {DEFAULT_FPS:g}; {FPS_RANGE[0]:g}-{FPS_RANGE[1]:g})"
@@ -90,11 +90,11 @@ def run_command(args: argparse.Namespace) -> int:
     elif args.action == "export":
         motion = Motion.load(args.motion)
         if args.format == "deepmimic":
-            from ..deepmimic import save_deepmimic
+            from ..data.deepmimic import save_deepmimic
 
             save_deepmimic(motion, args.out)
         else:
-            from ..retarget import export_bvh
+            from ..data.retarget import export_bvh
 
             export_bvh(motion, args.out, unit=args.unit)
         print(f"wrote {args.out}: {motion.num_frames} frames at {motion.fps:g} fps")

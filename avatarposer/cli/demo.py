@@ -31,11 +31,11 @@ from pathlib import Path
 
 from ..atomic import write_json
 from ..demo import DEMO_CLIP, ground_truth, headset_log
-from ..features import TrackerSignals, load_tracker_log, save_tracker_log
-from ..ik import IK_METHODS
-from ..model import DEVICES
-from ..skeleton import FPS_RANGE
-from ..synthetic import KINDS as SYNTHETIC_KINDS
+from ..headset.features import TrackerSignals, load_tracker_log, save_tracker_log
+from ..geometry.ik import IK_METHODS
+from ..learn.predictor import DEVICES
+from ..geometry.skeleton import FPS_RANGE
+from ..data.synthetic import KINDS as SYNTHETIC_KINDS
 from ._types import float_in
 
 MAX_SECONDS = 600.0  # [s] synthetic clip length: ten minutes is 36,000 frames at 60 Hz
@@ -67,11 +67,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def run_command(args: argparse.Namespace) -> int:
     import torch
 
-    from ..calibration import Calibration, true_body_scale
-    from ..metrics import markdown_rows, markdown_table, sequence_metrics
-    from ..model import load_checkpoint
-    from ..pipeline import floor_relative, predict_from_trackers
-    from ..resample import motion_at_times
+    from ..evaluate.ground_truth import true_body_scale
+    from ..headset.calibration import Calibration
+    from ..evaluate.metrics import markdown_rows, markdown_table, sequence_metrics
+    from ..learn.checkpoint import load_checkpoint
+    from ..runtime.pipeline import floor_relative, predict_from_trackers
+    from ..headset.resample import motion_at_times
 
     torch.set_num_threads(1)
     from sim_eval import render  # picks the headless GL backend before anything imports mujoco
@@ -106,7 +107,7 @@ def run_command(args: argparse.Namespace) -> int:
         pred = clean_motion(pred, floor_relative(signals, cal.floor_z))
         clean_ms = 1000 * (time.perf_counter() - start) / pred.num_frames
     pred.save(out / "prediction.npz")
-    from ..retarget import export_bvh
+    from ..data.retarget import export_bvh
 
     export_bvh(pred, out / "prediction.bvh")
     summary["input"] = {"source": source, "frames": len(signals.positions), "rate_hz": signals.fps,

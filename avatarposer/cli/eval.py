@@ -1,7 +1,7 @@
 """``avatarposer eval``: accuracy (and optionally physical plausibility) of models and baselines.
 
-The flags choose the predictors (checkpoints, :mod:`avatarposer.baselines`) and the motions;
-:mod:`avatarposer.evaluate` scores them. This module composes the layers: ``--physics``
+The flags choose the predictors (checkpoints, :mod:`avatarposer.evaluate.baselines`) and the motions;
+:mod:`avatarposer.evaluate.runner` scores them. This module composes the layers: ``--physics``
 passes :func:`sim_eval.metrics.plausibility_metrics` (with ``--track`` also
 :func:`sim_eval.tracking.trackability`: each scored prediction, and its ground truth, tracked by
 the physics tracker) and ``--clean`` :func:`sim_eval.clean.clean_motion` to the evaluation,
@@ -14,17 +14,17 @@ import dataclasses
 from pathlib import Path
 
 
-from .. import evaluate
+from ..evaluate import runner as evaluate
 from ..atomic import write_json, write_text
 from ..errors import AvatarPoserError
-from ..evaluate import (BASELINES, CleanedPredictor, MotionPredictor, Plausibility, compare, content_report,
+from ..evaluate.runner import (BASELINES, CleanedPredictor, MotionPredictor, Plausibility, compare, content_report,
                         evenly_spaced, fit_baselines, ground_truth_rows, ik_comparison, load_motions, motion_files,
                         report, tracking_report)
-from ..metrics import aggregate
-from ..ik import IK_METHODS
-from ..metrics import markdown_table
-from ..model import DEVICES
-from ..motion import DEFAULT_FPS
+from ..evaluate.metrics import aggregate
+from ..geometry.ik import IK_METHODS
+from ..evaluate.metrics import markdown_table
+from ..learn.predictor import DEVICES
+from ..data.motion import DEFAULT_FPS
 from ._types import MAX_COUNT, MAX_MINUTES, MAX_PROCESSES, non_negative_int, one_of, positive_float, positive_int, seed
 from .track import MAX_HORIZON, MAX_SAMPLES
 
@@ -116,7 +116,7 @@ def _predictors(args: argparse.Namespace) -> tuple[dict[str, MotionPredictor], i
     predictors: dict[str, MotionPredictor] = {}
     inputs = set()
     for ckpt in args.checkpoint:
-        from ..model import load_checkpoint
+        from ..learn.checkpoint import load_checkpoint
 
         predictor = load_checkpoint(ckpt, device=args.device)
         path = Path(ckpt)
@@ -147,7 +147,7 @@ def _predictors(args: argparse.Namespace) -> tuple[dict[str, MotionPredictor], i
 
 def _leave_one_out(args: argparse.Namespace) -> int:
     """``--leave-one-out``: each data set scored by the checkpoint that never saw it."""
-    from ..model import load_checkpoint
+    from ..learn.checkpoint import load_checkpoint
 
     if len(args.data) != 1 or not Path(args.data[0]).is_dir():
         raise AvatarPoserError("--leave-one-out needs --data DIR, one folder from `data build --split dataset`")

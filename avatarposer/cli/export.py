@@ -13,7 +13,7 @@ from sim_eval.export import FORMATS, PHC_GENDERS, SUFFIX_FORMATS, export_motion
 from sim_eval.replay import check_motion
 
 from ..errors import AvatarPoserError
-from ..motion import Motion
+from ..data.motion import Motion
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:

@@ -20,7 +20,7 @@ from ._types import one_of
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    from ..onnx_step import OPSET, OPSETS, QUANTIZE
+    from ..learn.onnx_step import OPSET, OPSETS, QUANTIZE
 
     parser.add_argument("--checkpoint", default="default",
                         help="model checkpoint (.pt) or 'default' (the shipped causal model)")
@@ -41,10 +41,10 @@ def check_against_torch(model, path: Path, frames: int = CHECK_FRAMES) -> float:
     and the torch model, over ``frames`` frames of a synthetic walk (``frames - 1`` poses)."""
     import torch
 
-    from ..features import TrackerSignals, tracker_features
-    from ..model import Predictor
-    from ..onnx_step import OnnxStep, read_metadata
-    from ..synthetic import synthetic_motion
+    from ..headset.features import TrackerSignals, tracker_features
+    from ..learn.predictor import Predictor
+    from ..learn.onnx_step import OnnxStep, read_metadata
+    from ..data.synthetic import synthetic_motion
 
     signals = TrackerSignals.from_motion(synthetic_motion("walk", seconds=frames / 60.0), model.num_inputs)
     rot = torch.as_tensor(signals.rotations, dtype=torch.float32)
@@ -57,8 +57,8 @@ def check_against_torch(model, path: Path, frames: int = CHECK_FRAMES) -> float:
 
 
 def run_command(args: argparse.Namespace) -> int:
-    from ..model import load_checkpoint
-    from ..onnx_step import export_step_onnx, input_names, output_names, read_metadata
+    from ..learn.checkpoint import load_checkpoint
+    from ..learn.onnx_step import export_step_onnx, input_names, output_names, read_metadata
 
     if args.out.suffix != ".onnx":
         raise AvatarPoserError(f"{args.out}: the output file must end in .onnx")

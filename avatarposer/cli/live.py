@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import AvatarPoserError
-from ..skeleton import FPS_RANGE
+from ..geometry.skeleton import FPS_RANGE
 from ._types import MAX_PROCESSES, float_in, non_negative_int, port, positive_int
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:
-    from ..ik import STREAMING_IK_METHODS
+    from ..geometry.ik import STREAMING_IK_METHODS
     from ..live import server, vmc
 
     sub = parser.add_subparsers(dest="live_command", required=True, metavar="{serve,replay}")
@@ -83,7 +83,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 def _load_calibration(path: Path | None):
     if path is None:
         return None
-    from ..calibration import Calibration
+    from ..headset.calibration import Calibration
 
     return Calibration.load(path)
 
@@ -91,7 +91,7 @@ def _load_calibration(path: Path | None):
 def _view_listener(port: int):
     """A ``server.PoseListener`` drawing into ``avatarposer.view.LiveView``, and the view (to close)."""
     from .. import view
-    from ..rotations import quaternion_to_matrix_np
+    from ..geometry.rotations import quaternion_to_matrix_np
 
     live = view.LiveView(port=port)
 
@@ -110,7 +110,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from ..live.server import LiveServer, check_host
     from ..live.vmc import VmcSender, parse_vmc_address
-    from ..model import load_checkpoint
+    from ..learn.checkpoint import load_checkpoint
 
     check_host(args.host, args.allow_remote)  # before loading anything (argparse checked the numbers)
     from ..live.access import normalise_origin
@@ -237,7 +237,7 @@ def _replay(args: argparse.Namespace) -> int:
     if args.url is None:
         import torch
 
-        from ..model import load_checkpoint
+        from ..learn.checkpoint import load_checkpoint
 
         torch.set_num_threads(1)
         predictor = load_checkpoint(args.checkpoint)

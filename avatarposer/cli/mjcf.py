@@ -10,7 +10,7 @@ from mjcf import DEFAULT_MASS_KG, ActuatorGains, body_weight, build_humanoid
 
 from ..atomic import write_text
 from ..errors import AvatarPoserError
-from ..skeleton import Skeleton
+from ..geometry.skeleton import Skeleton
 from ._types import float_in, non_negative_float, positive_float
 
 MAX_BETA = 10.0  # |SMPL shape coefficient|: they are standard deviations of the shape space; +-3 is already rare
@@ -53,7 +53,7 @@ def load_skeleton_source(source: str, betas=None):
         raise FileNotFoundError(f"{path}: no such skeleton source "
                                 "(give 'neutral', a motion .npz, a .bvh or an SMPL model .npz)")
     if path.suffix.lower() == ".bvh":
-        from ..retarget import retarget_bvh
+        from ..data.retarget import retarget_bvh
 
         return retarget_bvh(path).skeleton, None
     if path.suffix.lower() != ".npz":
@@ -64,12 +64,12 @@ def load_skeleton_source(source: str, betas=None):
     except Exception as exc:
         raise AvatarPoserError(f"{path}: cannot read as .npz ({exc})") from exc
     if "v_template" in keys:
-        from ..body_model import load_body_model
+        from ..data.body_model import load_body_model
 
         model = load_body_model(path)
         return model.skeleton(betas), model
     if "rest_joints" in keys:
-        from ..motion import Motion
+        from ..data.motion import Motion
 
         return Motion.load(path).skeleton, None
     raise AvatarPoserError(f"{path}: neither a motion file (rest_joints) nor an SMPL model (v_template); has "

@@ -10,7 +10,7 @@ from pathlib import Path
 from sim_eval.render import LAYOUTS, render_motion  # picks a headless GL backend before MuJoCo is imported
 from sim_eval.replay import load_motion
 
-from ..skeleton import FPS_RANGE
+from ..geometry.skeleton import FPS_RANGE
 from ._types import even_int, float_in, positive_int
 
 MAX_SIDE = 4096  # [pixels] frame width and height: 4K (a 4096 x 4096 frame renders with OSMesa and encodes in H.264)

@@ -1,8 +1,8 @@
-"""``avatarposer train --data DIR --out RUN (--minutes M | --iters N) [...]``: the flags of :mod:`avatarposer.train`.
+"""``avatarposer train --data DIR --out RUN (--minutes M | --iters N) [...]``: the flags of :mod:`avatarposer.learn.train`.
 
-The flags become a :class:`~avatarposer.train.TrainConfig` (a new run: the model's preset and
-the flags; ``--resume``: :func:`~avatarposer.train.resume_config`) and
-:func:`~avatarposer.train.train` runs it. Under ``torchrun -m avatarposer train`` every process
+The flags become a :class:`~avatarposer.learn.train.TrainConfig` (a new run: the model's preset and
+the flags; ``--resume``: :func:`~avatarposer.learn.train.resume_config`) and
+:func:`~avatarposer.learn.train.train` runs it. Under ``torchrun -m avatarposer train`` every process
 runs this, and rank 0 prints the checkpoint.
 """
 from __future__ import annotations
@@ -12,8 +12,9 @@ import os
 from pathlib import Path
 
 from ..errors import AvatarPoserError
-from ..model import DEVICES, MODEL_NAMES
-from ..train import ABLATIONS, CHECKPOINT_FILE, TrainConfig, resume_config, train
+from ..learn.predictor import DEVICES
+from ..learn.networks import MODEL_NAMES
+from ..learn.train import ABLATIONS, CHECKPOINT_FILE, TrainConfig, resume_config, train
 from ._types import MAX_COUNT, MAX_MINUTES, MAX_PROCESSES, one_of, positive_float, positive_int, seed
 
 MAX_BATCH_SIZE = 8192  # windows per step and process: 32 x the largest preset (256)

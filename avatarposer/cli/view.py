@@ -19,7 +19,7 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
 
 
 def run_command(args: argparse.Namespace) -> int:
-    from ..motion import Motion
+    from ..data.motion import Motion
     from ..view import view_motion
 
     motion = Motion.load(args.motion)

@@ -38,12 +38,12 @@ import math
 
 import numpy as np
 
-from .. import devices
+from ..headset import devices
 from ..errors import AvatarPoserError
-from ..fk import forward_kinematics_np
-from ..rotations import matrix_to_axis_angle_np
-from ..skeleton import NUM_JOINTS
-from ..streaming import MAX_TIMESTAMP, STATUSES  # the statuses of a pose reply; the accepted |time| [s]
+from ..geometry.fk import forward_kinematics_np
+from ..geometry.rotations import matrix_to_axis_angle_np
+from ..geometry.skeleton import NUM_JOINTS
+from ..runtime.streaming import MAX_TIMESTAMP, STATUSES  # the statuses of a pose reply; the accepted |time| [s]
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 64 * 1024  # larger messages are answered with an error

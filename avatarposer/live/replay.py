@@ -31,15 +31,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import devices
+from ..headset import devices
 from ..errors import AvatarPoserError
-from ..features import TrackerSignals, load_tracker_log
-from ..fk import forward_kinematics_np
-from ..metrics import position_metrics
-from ..motion import Motion
-from ..resample import motion_at_times, resample_tracker_signals
-from ..rotations import axis_angle_to_matrix_np, matrix_to_quaternion_np
-from ..skeleton import NUM_JOINTS
+from ..headset.features import TrackerSignals, load_tracker_log
+from ..geometry.fk import forward_kinematics_np
+from ..evaluate.metrics import position_metrics
+from ..data.motion import Motion
+from ..headset.resample import motion_at_times, resample_tracker_signals
+from ..geometry.rotations import axis_angle_to_matrix_np, matrix_to_quaternion_np
+from ..geometry.skeleton import NUM_JOINTS
 from . import protocol
 
 READY_TIMEOUT_SECONDS = 60.0  # for the first ready (model loading on the server)
@@ -329,7 +329,7 @@ def replay_log(log: str | Path | TrackerSignals, *, url: str | None = None, rate
     frames = prepare_frames(signals, rate=rate, convention=convention, device=device)
     if url is not None:
         return asyncio.run(replay_frames(url, frames, reference=reference))
-    from ..model import load_checkpoint
+    from ..learn.checkpoint import load_checkpoint
     from .server import BackgroundServer, LiveServer
 
     server = LiveServer(predictor if predictor is not None else load_checkpoint("default"), port=0,

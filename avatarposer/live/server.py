@@ -1,4 +1,4 @@
-"""The live server: protocol v1 over websockets, one :class:`~avatarposer.streaming.StreamingPoser` per connection.
+"""The live server: protocol v1 over websockets, one :class:`~avatarposer.runtime.streaming.StreamingPoser` per connection.
 
 A thin I/O shell around :mod:`.protocol` (parsing, replies), ``devices`` (the
 client's axes and device offsets), ``calibration`` and ``streaming``:
@@ -21,7 +21,7 @@ client's axes and device offsets), ``calibration`` and ``streaming``:
   frame gets exactly one ``pose`` reply.
 * Bad messages get an ``error`` reply; the connection and the server go on.
 * The network runs in a small thread pool shared by the connections (the
-  :class:`~avatarposer.model.Predictor` is loaded once and shared read-only),
+  :class:`~avatarposer.learn.predictor.Predictor` is loaded once and shared read-only),
   so the event loop keeps reading while a pose is computed.
 * Without a calibration file the avatar starts as the network's training body
   and is calibrated from the first seconds of the stream once the user stands
@@ -41,14 +41,14 @@ from typing import Callable
 
 import numpy as np
 
-from .. import devices
+from ..headset import devices
 from ..errors import AvatarPoserError
-from ..features import TrackerSignals
-from ..fk import forward_kinematics_np
-from ..model import Predictor
-from ..motion import DEFAULT_FPS
-from ..rotations import quaternion_to_matrix_np
-from ..streaming import StreamingPoser
+from ..headset.features import TrackerSignals
+from ..geometry.fk import forward_kinematics_np
+from ..learn.predictor import Predictor
+from ..data.motion import DEFAULT_FPS
+from ..geometry.rotations import quaternion_to_matrix_np
+from ..runtime.streaming import StreamingPoser
 from . import protocol
 from .access import LOOPBACK_NAMES, AccessPolicy, is_loopback  # noqa: F401 (re-exported)
 from .protocol import Calibrate, Frame, Hello, ProtocolError, Reset
@@ -462,7 +462,7 @@ class _Connection:
     async def _calibrate(self, require_still: bool = True) -> str | None:
         """Calibrate from the buffered frames; None on success, else why not. ``require_still=False``:
         estimate the standing head from the upright frames when the user never stood still."""
-        from ..calibration import CalibrationError, calibrate
+        from ..headset.calibration import CalibrationError, calibrate
 
         frames = list(self.buffer)
         span = frames[-1][0] - frames[0][0] if len(frames) > 1 else 0.0

@@ -35,10 +35,10 @@ import dataclasses
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .. import devices
+from ..headset import devices
 from ..errors import AvatarPoserError
-from ..fk import forward_kinematics_np
-from ..skeleton import JOINT_NAMES, PARENTS
+from ..geometry.fk import forward_kinematics_np
+from ..geometry.skeleton import JOINT_NAMES, PARENTS
 
 DEFAULT_PORT = 39539  # the VMC protocol's usual Marionette port
 

@@ -63,7 +63,7 @@ bl_info = {
 
 # --------------------------------------------------------------- tables ---
 
-# SMPL-22 joint order and tree (avatarposer/skeleton.py JOINT_NAMES, PARENTS).
+# SMPL-22 joint order and tree (avatarposer/geometry/skeleton.py JOINT_NAMES, PARENTS).
 JOINT_NAMES: tuple[str, ...] = (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee",
     "spine2", "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot",

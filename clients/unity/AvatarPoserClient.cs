@@ -53,7 +53,7 @@ namespace AvatarPoser
             }
         }
 
-        // SMPL order 0-21 (avatarposer/skeleton.py JOINT_NAMES / PARENTS). Parents come before children.
+        // SMPL order 0-21 (avatarposer/geometry/skeleton.py JOINT_NAMES / PARENTS). Parents come before children.
         public static readonly Joint[] Joints =
         {
             new Joint("pelvis", -1, HumanBodyBones.Hips, false),

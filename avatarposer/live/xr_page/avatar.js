@@ -2,7 +2,7 @@
 // Axes are WebXR's (right-handed, +y up, -z forward, metres); quaternions are {x, y, z, w} / [x, y, z, w].
 
 export const NUM_JOINTS = 22;
-// SMPL joint parents (avatarposer/skeleton.py PARENTS), joint order SMPL 0-21.
+// SMPL joint parents (avatarposer/geometry/skeleton.py PARENTS), joint order SMPL 0-21.
 export const PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19];
 export const HEAD = 15;
 export const NECK = 12;

@@ -1,0 +1,17 @@
+"""Motions and the files they come from: the ``Motion`` record, the readers and writers, the floor, data sets.
+
+* ``motion``: :class:`Motion` (SMPL-22 local rotations, AMASS ``trans``, rest joints, fps) and its ``.npz``.
+* Readers: ``bvh`` (BVH files), ``retarget`` (any BVH rig onto SMPL-22, with its joint maps in ``maps/``),
+  ``amass`` and ``body_model`` (AMASS ``.npz`` and SMPL/SMPL-H model files), ``deepmimic`` (DeepMimic
+  motion and character files); ``npz`` and ``safe_pickle`` read those containers without running code.
+* ``floor`` and ``contact``: soles, putting a motion on the floor, and the causal floor contact.
+* ``dataset``: ``data build`` (a folder of clips -> a 60 fps data set with split lists); ``synthetic``
+  (generated walks for tests and the demo); ``augment`` (training-time augmentation).
+"""
+from .contact import ContactRule, FloorContact, apply_floor_contact
+from .dataset import build_dataset, load_motion_file
+from .motion import Motion, MotionFileError
+from .retarget import RetargetError, export_bvh, retarget_bvh
+
+__all__ = ["ContactRule", "FloorContact", "Motion", "MotionFileError", "RetargetError", "apply_floor_contact",
+           "build_dataset", "export_bvh", "load_motion_file", "retarget_bvh"]

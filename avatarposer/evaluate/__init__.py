@@ -1,0 +1,14 @@
+"""Measuring predictions: the metrics, the baselines, the evaluation runner, the AMASS protocols.
+
+* ``metrics``: MPJPE, MPJRE, MPJVE, jitter and the per-part errors of one sequence; Markdown tables.
+* ``baselines``: pure IK (Final-IK-like), nearest neighbour (CoolMoves-like) and a GRU, with the
+  predictor interface of ``runner``.
+* ``runner``: ``avatarposer eval``'s core: predictors over clips, per-content and comparison tables.
+* ``protocols``: the AvatarPoser paper's AMASS protocols 1 and 2 and its Table 1.
+* ``ground_truth``: the calibration estimator run on clean mocap (the true body scale, the training
+  body's standing head height).
+"""
+from .metrics import markdown_table, sequence_metrics
+from .runner import compare, evaluate, load_motions, motion_files, report
+
+__all__ = ["compare", "evaluate", "load_motions", "markdown_table", "motion_files", "report", "sequence_metrics"]

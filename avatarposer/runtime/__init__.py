@@ -1,0 +1,10 @@
+"""Full-body motion from a headset, offline and live: the tracker-log pipeline and the streaming poser.
+
+* ``pipeline``: :func:`predict_from_trackers`: a tracker log at any rate -> calibration, 60 Hz network,
+  floor contact, arm IK, the motion at the log's timestamps (``avatarposer demo --input log.csv``).
+* ``streaming``: :class:`StreamingPoser`: the same, one frame at a time (``avatarposer live serve``).
+"""
+from .pipeline import TrackerPrediction, predict_from_trackers
+from .streaming import StreamingPoser, StreamPose
+
+__all__ = ["StreamPose", "StreamingPoser", "TrackerPrediction", "predict_from_trackers"]
