@@ -1,6 +1,6 @@
 """``avatarposer export-onnx --out model.onnx``: write the streaming network's step graph for engines.
 
-The graph (``onnx_step.py``) takes the previous and the current frame's tracker
+The graph (``learn/onnx_step.py``) takes the previous and the current frame's tracker
 poses and the key/value cache, and returns the frame's 22 local rotations and
 the next cache; ``docs/onnx.md`` documents its inputs and outputs, and the file
 carries the same text in its ``metadata_props``. After writing, the command runs

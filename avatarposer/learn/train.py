@@ -15,7 +15,7 @@ One page, top to bottom: a config, the data in memory, the loss, the loop.
   ``--layers 1 --init default``): the same three terms against the teacher's
   predicted rotations of the same windows are added, times ``distill_weight``.
 * Devices (``--device auto|cpu|cuda|mps``, :func:`~avatarposer.learn.predictor.resolve_device`):
-  the data stay on the CPU, where windows are sampled and augmented (``augment.py``
+  the data stay on the CPU, where windows are sampled and augmented (``data/augment.py``
   is CPU code, and the windows of a seed are then the same on every device); each
   batch moves to the device. The network runs under bfloat16 autocast on CPUs with native bf16
   (AVX512-BF16, AMX) and on CUDA GPUs with bf16, in float32 elsewhere (AVX2 CPUs, MPS).
