@@ -408,7 +408,33 @@ def test_clean_motion_is_not_repaired():
     local, rest = _walk_local()
     out, counts = repair_impossible_rotations(local, rest, 60.0)
     np.testing.assert_array_equal(out, local)
-    assert counts == {"flipped": 0, "bridged": 0}
+    assert counts == {"forearm_twist": 0, "flipped": 0, "bridged": 0}
+
+
+def test_a_wrist_twisted_past_its_range_hands_the_excess_to_its_elbow():
+    """A straight left arm, its hand pronated 120 deg on the wrist (range 80): the elbow takes the 40 deg beyond,
+    about the forearm's bone; every joint position and the hand's frame stay, and the arm stays in range.
+    Bent 90 deg, the elbow cannot take it (its twist hinge turns the upper arm), and the wrist keeps it."""
+    local, rest = _walk_local()
+    bone = (rest[20] - rest[18]) / np.linalg.norm(rest[20] - rest[18])
+    local[:, 18] = np.eye(3)
+    twisted = local.copy()
+    twisted[:, 20] = Rotation.from_rotvec(np.radians(120) * bone).as_matrix() @ twisted[:, 20]
+    assert (joint_range_excess_deg(twisted)[:, 20] > 30).all()
+    out, counts = repair_impossible_rotations(twisted, rest, 60.0)
+    assert counts["forearm_twist"] == len(local) and counts["flipped"] == counts["bridged"] == 0
+    excess = joint_range_excess_deg(out)
+    assert excess[:, [18, 20]].max() < 5.0, excess[:, [18, 20]].max(0)
+    pose = lambda m: Motion(matrix_to_axis_angle_np(m), np.zeros((len(m), 3)), rest, 60.0).forward_kinematics()
+    (p0, r0), (p1, r1) = pose(twisted), pose(out)
+    np.testing.assert_allclose(p1, p0, atol=1e-9)
+    np.testing.assert_allclose(r1[:, 20], r0[:, 20], atol=1e-9)  # the hand's frame
+    np.testing.assert_array_equal(out[:, 21], local[:, 21])  # the other arm, in range, untouched
+
+    bent = twisted.copy()
+    bent[:, 18] = Rotation.from_rotvec([0.0, -np.pi / 2, 0.0]).as_matrix()  # flexion: -y for the left elbow
+    out, counts = repair_impossible_rotations(bent, rest, 60.0)
+    assert counts["forearm_twist"] == 0 and joint_range_excess_deg(out)[:, 18].max() < 1e-6
 
 
 def test_a_head_turned_half_round_on_the_neck_is_turned_back_with_positions_kept():

@@ -84,7 +84,7 @@ from ..geometry.fk import tree_fk
 from .floor import place_on_floor, planted_mask
 from .motion import DEFAULT_FPS, Motion
 from ..geometry.skeleton import (BODY_TO_WORLD, InputError, FOOT_JOINTS, FPS_RANGE, HEAD, HINGE_FLEXION_AXES, JOINT_NAMES,
-                       NEUTRAL_REST_JOINTS, NUM_JOINTS, PARENTS, joint_range_excess_deg)
+                       NEUTRAL_REST_JOINTS, NUM_JOINTS, PARENTS, joint_range_excess_deg, joint_ranges_deg)
 from ..geometry.splines import slerp, true_runs
 
 MAPS_DIR = Path(__file__).resolve().parent / "maps"
@@ -1092,10 +1092,62 @@ def _share_twist_with_neck(local: np.ndarray, rest: np.ndarray) -> np.ndarray:
     return local
 
 
+def _share_forearm_twist(local: np.ndarray, rest: np.ndarray) -> tuple[np.ndarray, int]:
+    """(T,22,3,3) local rotations with each wrist's twist beyond its range handed to its elbow; frames changed.
+
+    A forearm pronates along its length, but a rig's hand joint often carries the whole turn, past the
+    wrist's twist range (``JOINT_RANGES_DEG``: x, the forearm's axis). The excess twist about the forearm's
+    rest bone ``b`` (elbow -> wrist) moves to the elbow, as far as the elbow's own twist range allows: the
+    elbow turns by ``phi`` about ``b`` and the wrist by ``-phi`` (the elbow's twist from its rotation
+    ``S T_b``, the wrist's from ``T_b S``, as :func:`_share_neck_twist`). Every joint position and the hand's
+    frame are unchanged; a wrist within its range is untouched. The elbow's twist hinge (x, before its
+    flexion) turns the upper arm, which is the forearm's axis only while the elbow is nearly straight: where
+    the whole ``phi`` would put the elbow more than ``FLIPPED_EXCESS_DEG`` beyond its range (a bent elbow's
+    other hinges), the largest of 3/4, 1/2 and 1/4 of it that does not is taken, or none, and the wrist
+    keeps the rest. On the first 60 Bandai clips this took the frames with a wrist over 5 deg beyond its
+    range from 5.6 / 5.2 % to 3.4 / 4.7 % (right / left; waves), ``scripts/check_joint_ranges.py``.
+    """
+    local = local.copy()
+    changed = np.zeros(len(local), bool)
+    for elbow, wrist in ((18, 20), (19, 21)):
+        b = rest[wrist] - rest[elbow]
+        if not np.isfinite(b).all() or np.linalg.norm(b) < _MIN_BONE_M:
+            continue
+        b = b / np.linalg.norm(b)
+        sign = 1.0 if b[0] >= 0 else -1.0  # b runs along +x (left arm) or -x (right): twist = sign * x hinge
+        (wlo, whi), (elo, ehi) = (np.radians(joint_ranges_deg(JOINT_NAMES[j])[0]) for j in (wrist, elbow))
+        wrap = lambda angle: np.angle(np.exp(1j * angle))  # noqa: E731  (-pi, pi]
+        tau_wrist = sign * wrap(-_twist_angle(np.swapaxes(local[:, wrist], -1, -2), b))  # in the x hinge's sense
+        tau_elbow = sign * wrap(_twist_angle(local[:, elbow], b))
+        phi = tau_wrist - np.clip(tau_wrist, wlo, whi)  # the wrist's excess ...
+        phi = np.clip(phi, np.minimum(elo - tau_elbow, 0.0), np.maximum(ehi - tau_elbow, 0.0))  # ... the elbow takes
+        rows = np.flatnonzero(np.abs(phi) > 1e-9)
+        if not rows.size:
+            continue
+        pair = np.broadcast_to(np.eye(3), (len(rows), NUM_JOINTS, 3, 3)).copy()  # only these two joints count
+        pair[:, elbow], pair[:, wrist] = local[rows, elbow], local[rows, wrist]
+        before = joint_range_excess_deg(pair)
+        best = pair.copy()
+        taken = np.zeros(len(rows), bool)
+        for scale in (1.0, 0.75, 0.5, 0.25):
+            turn = Rotation.from_rotvec((scale * sign * phi[rows])[:, None] * b).as_matrix()
+            trial = pair.copy()
+            trial[:, elbow] = pair[:, elbow] @ turn
+            trial[:, wrist] = np.swapaxes(turn, -1, -2) @ pair[:, wrist]
+            excess = joint_range_excess_deg(trial)
+            ok = ~taken & (excess[:, elbow] <= np.maximum(before[:, elbow], FLIPPED_EXCESS_DEG)) \
+                & (excess[:, wrist] < before[:, wrist])
+            best[ok], taken = trial[ok], taken | ok
+        local[rows, elbow], local[rows, wrist] = best[:, elbow], best[:, wrist]
+        changed[rows[taken]] = True
+    return local, int(changed.sum())
+
+
 def repair_impossible_rotations(local: np.ndarray, rest: np.ndarray, fps: float) -> tuple[np.ndarray, dict[str, int]]:
     """Undo a capture's twist flips and bridge its short glitches: local rotations a body can make.
 
-    Per joint, frames whose local rotation lies more than ``IMPOSSIBLE_EXCESS_DEG`` beyond the range
+    First each wrist's twist beyond its range goes to its elbow (:func:`_share_forearm_twist`: the forearm
+    turns along its length; positions and the hand's frame unchanged). Then, per joint, frames whose local rotation lies more than ``IMPOSSIBLE_EXCESS_DEG`` beyond the range
     (``skeleton.joint_range_excess_deg``) are repaired in two ways, in this order:
 
     1. **twist flip**: a half turn about the bone to the joint's only child (a leaf: the bone from its
@@ -1109,10 +1161,11 @@ def repair_impossible_rotations(local: np.ndarray, rest: np.ndarray, fps: float)
         local: (T,22,3,3) local rotations; rest: (22,3) [m] rest joints; fps: [Hz] frame rate.
 
     Returns:
-        the repaired (T,22,3,3) rotations and counts ``{"flipped": frames, "bridged": frames}`` over joints.
+        the repaired (T,22,3,3) rotations and counts ``{"forearm_twist": frames, "flipped": frames,
+        "bridged": frames}`` (the last two over joints).
     """
-    local = np.array(local, dtype=np.float64)
-    counts = {"flipped": 0, "bridged": 0}
+    local, shared = _share_forearm_twist(np.array(local, dtype=np.float64), rest)
+    counts = {"forearm_twist": shared, "flipped": 0, "bridged": 0}
     excess = joint_range_excess_deg(local)
     if not (excess > IMPOSSIBLE_EXCESS_DEG).any():
         return local, counts
