@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .data.motion import DEFAULT_FPS, Motion
 from .errors import AvatarPoserError
 from .headset.features import TrackerSignals
-from .data.motion import DEFAULT_FPS, Motion
 
 
 # A clip of the shipped model's test split (never seen in training), used when ../shared is there.

@@ -46,12 +46,12 @@ import warnings
 import numpy as np
 import viser
 
+from .data.motion import Motion
 from .errors import AvatarPoserError
 from .geometry.heading import heading_angle_np
-from .live.access import is_loopback
-from .data.motion import Motion
 from .geometry.rotations import matrix_to_quaternion_np
 from .geometry.skeleton import HEAD, NUM_JOINTS, PARENTS, TRACKED_JOINTS
+from .live.access import is_loopback
 
 # Colours (RGB 0-255); lines and dots are unlit, so the page shows exactly these.
 # Both differ from the page's own orange and blue (Mantine's #fd7e14, #228be6) by > 50 in a channel.

@@ -10,8 +10,8 @@ import argparse
 from pathlib import Path
 
 from ..data.dataset import SPLITS, build_dataset, load_motion_file, parse_fps_overrides
-from ..errors import AvatarPoserError
 from ..data.motion import DEFAULT_FPS, Motion
+from ..errors import AvatarPoserError
 from ..geometry.skeleton import FPS_RANGE
 from ._types import MAX_PROCESSES, float_in, fraction, positive_int, seed
 

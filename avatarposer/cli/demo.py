@@ -30,12 +30,12 @@ import time
 from pathlib import Path
 
 from ..atomic import write_json
-from ..demo import DEMO_CLIP, ground_truth, headset_log
-from ..headset.features import TrackerSignals, load_tracker_log, save_tracker_log
-from ..geometry.ik import IK_METHODS
-from ..learn.predictor import DEVICES
-from ..geometry.skeleton import FPS_RANGE
 from ..data.synthetic import KINDS as SYNTHETIC_KINDS
+from ..demo import DEMO_CLIP, ground_truth, headset_log
+from ..geometry.ik import IK_METHODS
+from ..geometry.skeleton import FPS_RANGE
+from ..headset.features import TrackerSignals, load_tracker_log, save_tracker_log
+from ..learn.predictor import DEVICES
 from ._types import float_in
 
 MAX_SECONDS = 600.0  # [s] synthetic clip length: ten minutes is 36,000 frames at 60 Hz

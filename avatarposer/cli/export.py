@@ -12,8 +12,8 @@ from pathlib import Path
 from sim_eval.export import FORMATS, PHC_GENDERS, SUFFIX_FORMATS, export_motion
 from sim_eval.replay import check_motion
 
-from ..errors import AvatarPoserError
 from ..data.motion import Motion
+from ..errors import AvatarPoserError
 
 
 def configure_parser(parser: argparse.ArgumentParser) -> None:

@@ -12,8 +12,8 @@ import os
 from pathlib import Path
 
 from ..errors import AvatarPoserError
-from ..learn.predictor import DEVICES
 from ..learn.networks import MODEL_NAMES
+from ..learn.predictor import DEVICES
 from ..learn.train import ABLATIONS, CHECKPOINT_FILE, TrainConfig, resume_config, train
 from ._types import MAX_COUNT, MAX_MINUTES, MAX_PROCESSES, one_of, positive_float, positive_int, seed
 

@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .body_model import BodyModelError, body_model_path, load_body_model
 from ..errors import AvatarPoserError
+from ..geometry.skeleton import MAX_JOINT_FRAMES, NUM_JOINTS, Skeleton
+from .body_model import BodyModelError, body_model_path, load_body_model
 from .motion import Motion, MotionFileError
 from .npz import NpyHeader, _short, read_npz_headers
-from ..geometry.skeleton import MAX_JOINT_FRAMES, NUM_JOINTS, Skeleton
 
 POSE_WIDTHS = {72: "SMPL", 156: "SMPL-H", 165: "SMPL-X"}
 _FPS_KEYS = ("mocap_framerate", "mocap_frame_rate")

@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 
 
-from .safe_pickle import UnsafePickleError, npz_object_array
 from ..geometry.skeleton import (JOINT_NAMES, MAX_REST_COORD, NUM_JOINTS, PARENTS, InputError, Skeleton,
                                  check_rest_plausible)
+from .safe_pickle import UnsafePickleError, npz_object_array
 
 REQUIRED_KEYS = ("v_template", "shapedirs", "J_regressor", "kintree_table")
 GENDERS = ("male", "female", "neutral")

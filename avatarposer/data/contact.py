@@ -31,10 +31,10 @@ import numpy as np
 
 from ..config import check_numbers
 from ..errors import AvatarPoserError
-from .floor import _FOOT_POINT_JOINTS, _foot_points, foot_end_points, sole_points
 from ..geometry.ik import LEGS, _frame_fk, _frame_ik, _limb_skeleton
 from ..geometry.skeleton import PARENTS
 from ..geometry.splines import true_runs
+from .floor import _FOOT_POINT_JOINTS, _foot_points, foot_end_points, sole_points
 
 # A foot is raised by bending the leg only while its ankle stays this far (times the leg's length)
 # below its hip: about 115 deg of knee flexion for a level thigh. Beyond, the body is lifted.

@@ -63,12 +63,12 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 from tqdm import tqdm
 
-from .amass import is_amass_file, load_amass, read_split_list
 from ..atomic import write_json, write_text
 from ..errors import AvatarPoserError
+from ..geometry.skeleton import InputError
+from .amass import is_amass_file, load_amass, read_split_list
 from .floor import place_on_floor
 from .motion import DEFAULT_FPS, Motion
-from ..geometry.skeleton import InputError
 
 MANIFEST_VERSION = 1
 MAX_NAME_CHARS = 200  # clip names are cut to this (a file name may have 255 bytes, with the atomic temporary's affixes)

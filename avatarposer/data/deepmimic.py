@@ -67,12 +67,12 @@ from scipy.spatial.transform import Rotation
 
 from ..atomic import write_text
 from ..geometry.fk import tree_fk
-from .motion import DEFAULT_FPS, Motion, MotionFileError
 from ..geometry.rotations import (axis_angle_to_matrix_np, matrix_to_quaternion_np, quat_wxyz_to_xyzw,
                         quaternion_to_matrix_np)
 from ..geometry.skeleton import (BODY_TO_WORLD, BONE_LENGTH_RANGE, FPS_RANGE, MAX_FRAMES, MAX_POSITION, MAX_RESAMPLE_RATIO,
                        MAX_REST_COORD, MAX_ROTVEC_NORM, NEUTRAL_REST_JOINTS, NUM_JOINTS, clip_text, joint_index)
 from ..geometry.splines import interpolate_positions, interpolate_rotations
+from .motion import DEFAULT_FPS, Motion, MotionFileError
 
 MAX_FILE_BYTES = 1 << 28  # [bytes] 256 MiB: ~300,000 humanoid3d frames (40 min at 120 Hz)
 SNIFF_BYTES = 1 << 16  # bytes :func:`is_deepmimic_file` reads

@@ -19,8 +19,8 @@ import functools
 
 import numpy as np
 
-from .motion import Motion
 from ..geometry.skeleton import foot_shape, sole_clearance
+from .motion import Motion
 
 STANCE_SPEED = 0.2  # [m/s] horizontal speed of the lowest sole point below which a frame is stance
 FLOOR_PERCENTILE = 5.0  # [%] of the stance frames' lowest sole heights that is put at z = 0

@@ -15,12 +15,12 @@ from scipy.spatial.transform import Rotation
 
 from ..atomic import atomic_path
 from ..geometry.fk import forward_kinematics_np
-from .npz import read_npz_headers
 from ..geometry.rotations import axis_angle_to_matrix_np
 from ..geometry.skeleton import MAX_FRAMES, MAX_RESAMPLE_RATIO
 from ..geometry.skeleton import (FPS_RANGE, MAX_POSITION, MAX_REST_COORD, MAX_ROTVEC_NORM, NUM_JOINTS, InputError, Skeleton,
                        check_rest_plausible, check_root_speed)
 from ..geometry.splines import interpolate_positions, interpolate_rotations
+from .npz import read_npz_headers
 
 DEFAULT_FPS = 60.0
 _KEYS = ("poses", "trans", "rest_joints", "fps", "source")

@@ -23,8 +23,8 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from ..errors import AvatarPoserError
 from ..geometry.fk import forward_kinematics_np
-from .motion import Motion
 from ..geometry.skeleton import BODY_TO_WORLD, FOOT_JOINTS, NUM_JOINTS, Skeleton, joint_index
+from .motion import Motion
 
 KINDS = ("walk", "turn", "reach", "crouch")
 GROUND_CLEARANCE = 0.05  # [m] height of the lowest foot joint (SMPL's toe joint sits ~5 cm above the sole)

@@ -15,9 +15,9 @@ from typing import TYPE_CHECKING, Iterable
 import numpy as np
 
 from ..geometry.skeleton import FOOT_JOINTS, HEAD, LEFT_WRIST, RIGHT_WRIST, sole_clearance
-from ..headset.features import TrackerSignals
 from ..headset.calibration import (MAX_HEAD_TILT_DEG, UPRIGHT_PERCENTILE, CalibrationError, calibrate, rest_head_height,
                                    stride_speed, tilt_deg)
+from ..headset.features import TrackerSignals
 
 if TYPE_CHECKING:
     from ..data.motion import Motion

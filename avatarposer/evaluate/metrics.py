@@ -30,8 +30,8 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..errors import AvatarPoserError
 from ..data.motion import Motion
+from ..errors import AvatarPoserError
 from ..geometry.skeleton import HAND_JOINTS, LOWER_BODY_JOINTS, NUM_JOINTS, UPPER_BODY_JOINTS
 
 ROTATION_JOINTS: tuple[int, ...] = tuple(range(1, NUM_JOINTS))  # pose_body: every joint but the root

@@ -24,8 +24,8 @@ from pathlib import Path, PurePath
 
 from ..atomic import write_text
 from ..errors import AvatarPoserError
-from .runner import GROUND_TRUTH
 from .metrics import METRIC_BY_KEY, markdown_rows
+from .runner import GROUND_TRUTH
 
 PROTOCOL_1_SUBSETS: tuple[str, ...] = ("CMU", "BioMotionLab_NTroje", "MPI_HDM05")
 PROTOCOL_2_TRAIN: tuple[str, ...] = ("CMU", "MPI_Limits", "TotalCapture", "Eyes_Japan_Dataset", "KIT",

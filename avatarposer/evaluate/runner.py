@@ -35,11 +35,11 @@ from typing import Callable, Protocol
 import numpy as np
 
 from ..data.dataset import clip_content, read_dataset_list
+from ..data.motion import DEFAULT_FPS, Motion
 from ..errors import AvatarPoserError
 from ..geometry.ik import IK_METHODS
 from ..headset.features import TrackerSignals
 from .metrics import JERK_UNIT, aggregate, jitter, markdown_table, sequence_metrics
-from ..data.motion import DEFAULT_FPS, Motion
 
 BASELINES = ("pure-ik", "knn", "gru")
 _SPLIT_LISTS = ("train", "test", "test_seen")  # the lists ``avatarposer data build`` writes

@@ -25,9 +25,9 @@ import numpy as np
 import torch
 
 from ..atomic import atomic_path, write_text
-from ..errors import AvatarPoserError
 from ..data.motion import Motion
 from ..data.npz import read_npz_headers
+from ..errors import AvatarPoserError
 from ..geometry.rotations import matrix_to_quaternion_np, matrix_to_rot6d, quaternion_to_matrix_np
 from ..geometry.skeleton import (FPS_RANGE, JOINT_NAMES, MAX_FRAMES, MAX_POSITION, MAX_ROOT_SPEED, TRACKED_JOINTS,
                        TRACKED_JOINTS_WITH_PELVIS, InputError, clip_text)

@@ -24,10 +24,10 @@ from torch import nn
 from torch.nn import functional as F
 
 from ..errors import AvatarPoserError
-from ..headset.features import FEATURE_DIM, feature_slices, num_inputs_of, tracker_features
 from ..geometry.heading import heading_cos_sin
 from ..geometry.rotations import matrix_to_rot6d, rot6d_to_matrix
 from ..geometry.skeleton import HEAD, NUM_JOINTS
+from ..headset.features import FEATURE_DIM, feature_slices, num_inputs_of, tracker_features
 
 WINDOW = 40  # frames of context, AvatarPoser's window at 60 fps
 MODEL_NAMES = ("avatarposer", "default")

@@ -14,13 +14,13 @@ from torch import nn
 
 from ..data.contact import DEFAULT_RULE as DEFAULT_CONTACT_RULE
 from ..data.contact import apply_floor_contact
+from ..data.motion import DEFAULT_FPS, Motion
 from ..errors import AvatarPoserError
-from ..headset.features import FEATURE_DIM, TrackerSignals, tracked_joints, tracker_features
 from ..geometry.fk import forward_kinematics
 from ..geometry.ik import IK_METHODS
-from ..data.motion import DEFAULT_FPS, Motion
 from ..geometry.rotations import matrix_to_axis_angle_np, matrix_to_rot6d_np, rot6d_to_matrix, rot6d_to_matrix_np
 from ..geometry.skeleton import HEAD, LEFT_WRIST, LOWER_BODY_JOINTS, NEUTRAL_REST_JOINTS, NUM_JOINTS, RIGHT_WRIST
+from ..headset.features import FEATURE_DIM, TrackerSignals, tracked_joints, tracker_features
 from .networks import CausalAvatarPoser, model_name, pose_from_6d
 
 # ------------------------------------------------------------ smoothing ---

@@ -54,22 +54,22 @@ from torch.nn import functional as F
 from torch.nn.parallel import DistributedDataParallel
 
 from ..atomic import atomic_path, write_text
+from ..config import config_from_dict
 from ..data.augment import NONE as NO_AUGMENTATION
 from ..data.augment import (Augmentation, corrupt_trackers, curve_path, interpolate_windows, mirror, rotate_heading,
                       scale_bodies, time_warp)
-from ..evaluate.ground_truth import measure_standing_head_height
-from ..config import config_from_dict
 from ..data.dataset import read_dataset_list
-from ..errors import AvatarPoserError
-from ..headset.features import tracked_joints, tracker_features
-from ..geometry.fk import forward_kinematics
-from ..evaluate.metrics import METRES_TO_CM
-from .predictor import DEVICES, resolve_device
-from .networks import MODEL_NAMES, WINDOW, CausalAvatarPoser, build_model, canonicalize_features
-from .checkpoint import CheckpointError, checkpoint_state, read_checkpoint
 from ..data.motion import DEFAULT_FPS, Motion
+from ..errors import AvatarPoserError
+from ..evaluate.ground_truth import measure_standing_head_height
+from ..evaluate.metrics import METRES_TO_CM
+from ..geometry.fk import forward_kinematics
 from ..geometry.rotations import matrix_to_rot6d, rot6d_to_matrix
 from ..geometry.skeleton import HEAD, NUM_JOINTS
+from ..headset.features import tracked_joints, tracker_features
+from .checkpoint import CheckpointError, checkpoint_state, read_checkpoint
+from .networks import MODEL_NAMES, WINDOW, CausalAvatarPoser, build_model, canonicalize_features
+from .predictor import DEVICES, resolve_device
 
 # Ablations of the paper (Sec. 4.3) as config overrides; "no IK" is ``eval --ik none``.
 ABLATIONS: dict[str, dict] = {"no-stabilizer": {"stabilizer": False}, "no-fk-loss": {"position_weight": 0.0},

@@ -38,11 +38,11 @@ import math
 
 import numpy as np
 
-from ..headset import devices
 from ..errors import AvatarPoserError
 from ..geometry.fk import forward_kinematics_np
 from ..geometry.rotations import matrix_to_axis_angle_np
 from ..geometry.skeleton import NUM_JOINTS
+from ..headset import devices
 from ..runtime.streaming import MAX_TIMESTAMP, STATUSES  # the statuses of a pose reply; the accepted |time| [s]
 
 PROTOCOL_VERSION = 1

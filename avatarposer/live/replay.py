@@ -31,15 +31,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..headset import devices
-from ..errors import AvatarPoserError
-from ..headset.features import TrackerSignals, load_tracker_log
-from ..geometry.fk import forward_kinematics_np
-from ..evaluate.metrics import position_metrics
 from ..data.motion import Motion
-from ..headset.resample import motion_at_times, resample_tracker_signals
+from ..errors import AvatarPoserError
+from ..evaluate.metrics import position_metrics
+from ..geometry.fk import forward_kinematics_np
 from ..geometry.rotations import axis_angle_to_matrix_np, matrix_to_quaternion_np
 from ..geometry.skeleton import NUM_JOINTS
+from ..headset import devices
+from ..headset.features import TrackerSignals, load_tracker_log
+from ..headset.resample import motion_at_times, resample_tracker_signals
 from . import protocol
 
 READY_TIMEOUT_SECONDS = 60.0  # for the first ready (model loading on the server)

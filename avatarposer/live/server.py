@@ -41,13 +41,13 @@ from typing import Callable
 
 import numpy as np
 
-from ..headset import devices
-from ..errors import AvatarPoserError
-from ..headset.features import TrackerSignals
-from ..geometry.fk import forward_kinematics_np
-from ..learn.predictor import Predictor
 from ..data.motion import DEFAULT_FPS
+from ..errors import AvatarPoserError
+from ..geometry.fk import forward_kinematics_np
 from ..geometry.rotations import quaternion_to_matrix_np
+from ..headset import devices
+from ..headset.features import TrackerSignals
+from ..learn.predictor import Predictor
 from ..runtime.streaming import StreamingPoser
 from . import protocol
 from .access import LOOPBACK_NAMES, AccessPolicy, is_loopback  # noqa: F401 (re-exported)

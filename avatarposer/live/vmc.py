@@ -35,10 +35,10 @@ import dataclasses
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..headset import devices
 from ..errors import AvatarPoserError
 from ..geometry.fk import forward_kinematics_np
 from ..geometry.skeleton import JOINT_NAMES, PARENTS
+from ..headset import devices
 
 DEFAULT_PORT = 39539  # the VMC protocol's usual Marionette port
 

@@ -28,15 +28,15 @@ import dataclasses
 import numpy as np
 import torch
 
-from ..headset.calibration import Calibration, calibrate, fit_body, refit_calibration
 from ..data.contact import DEFAULT_RULE, apply_floor_contact
-from ..headset.features import TrackerSignals
-from ..geometry.ik import refine_arms
-from ..learn.predictor import Predictor, root_translation
 from ..data.motion import DEFAULT_FPS, Motion
-from ..headset.resample import motion_at_times, resample_tracker_signals
+from ..geometry.ik import refine_arms
 from ..geometry.rotations import matrix_to_axis_angle_np
 from ..geometry.skeleton import HEAD, LEFT_WRIST, RIGHT_WRIST
+from ..headset.calibration import Calibration, calibrate, fit_body, refit_calibration
+from ..headset.features import TrackerSignals
+from ..headset.resample import motion_at_times, resample_tracker_signals
+from ..learn.predictor import Predictor, root_translation
 
 
 @dataclasses.dataclass

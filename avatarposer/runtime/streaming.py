@@ -40,18 +40,18 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from ..data.contact import DEFAULT_RULE, FloorContact
-from ..errors import AvatarPoserError
-from ..headset.features import MAX_POSITION, is_rotation, tracked_joints, tracker_features
-from ..geometry.ik import IK_METHODS, STREAMING_IK_METHODS, two_bone_ik
-from ..learn.networks import HEAD_CHAIN, CausalAvatarPoser, pose_from_6d
-from ..learn.predictor import Predictor, RotationSmoother, check_body_scale, resolve_device
 from ..data.motion import DEFAULT_FPS
-from ..learn.onnx_step import OnnxStep
-from ..headset.resample import GAP_SECONDS  # a longer pause between frames is a gap: no interpolation across it
-from ..geometry.splines import slerp
+from ..errors import AvatarPoserError
+from ..geometry.ik import IK_METHODS, STREAMING_IK_METHODS, two_bone_ik
 from ..geometry.rotations import geodesic_angle_np, matrix_to_axis_angle_np, quaternion_to_matrix_np
 from ..geometry.skeleton import (BODY_TO_WORLD, FOOT_JOINTS, HEAD, JOINT_NAMES, LEFT_WRIST, NUM_JOINTS, RIGHT_WRIST,
                                  Skeleton)
+from ..geometry.splines import slerp
+from ..headset.features import MAX_POSITION, is_rotation, tracked_joints, tracker_features
+from ..headset.resample import GAP_SECONDS  # a longer pause between frames is a gap: no interpolation across it
+from ..learn.networks import HEAD_CHAIN, CausalAvatarPoser, pose_from_6d
+from ..learn.onnx_step import OnnxStep
+from ..learn.predictor import Predictor, RotationSmoother, check_body_scale, resolve_device
 
 # Statuses of a pushed frame (StreamPose.status):
 #   ok        every tracker valid; the pose is predicted from this frame.
