@@ -135,34 +135,33 @@ def test_table_1_rows_and_all_row(tmp_path):
 
 
 @pytest.mark.slow
-def test_script_end_to_end(amass_tree, tmp_path):
+@pytest.mark.parametrize("protocol", ["1", "2"])
+def test_script_end_to_end(amass_tree, tmp_path, protocol):
+    """``scripts/amass_protocol.sh`` for one protocol (``PROTOCOLS``; one each, so each run stays under 30 s):
+    the file lists, the data sets' splits, 2 training steps, the evaluations and Table 1."""
     root, splits, body = amass_tree
     work = tmp_path / "work"
-    env = dict(os.environ, PYTHON=sys.executable, ITERS="2", BATCH_SIZE="8", WORKERS="1", IK="none")
+    env = dict(os.environ, PYTHON=sys.executable, ITERS="2", BATCH_SIZE="8", WORKERS="1", IK="none", PROTOCOLS=protocol)
     done = subprocess.run(["bash", str(REPO / "scripts" / "amass_protocol.sh"), str(root), str(body), str(splits),
                            str(work)], env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
-
-    def split_sources(protocol):
-        manifest = json.loads((work / f"protocol{protocol}" / "data" / "manifest.json").read_text())
-        clips = [c for c in manifest["clips"].values() if c["status"] == "ok"]
-        return ({c["relative"] for c in clips if c["split"] == "train"},
-                {c["relative"] for c in clips if c["split"] == "test"})
-
-    train, test = split_sources(1)
-    assert train == {f"{t}_poses.npz" for tr, _ in OFFICIAL_LISTS.values() for t in tr}
-    assert test == {f"{t}_poses.npz" for _, te in OFFICIAL_LISTS.values() for t in te}
-    train, test = split_sources(2)
-    assert {Path(r).parts[0] for r in train} == {"CMU", "BMLrub", "HDM05"} and len(train) == 8
-    assert {Path(r).parts[0] for r in test} == set(PROTOCOL_2_TEST) and len(test) == 4
-    assert "training without the subsets absent" in done.stderr
-
+    manifest = json.loads((work / f"protocol{protocol}" / "data" / "manifest.json").read_text())
+    clips = [c for c in manifest["clips"].values() if c["status"] == "ok"]
+    train = {c["relative"] for c in clips if c["split"] == "train"}
+    test = {c["relative"] for c in clips if c["split"] == "test"}
     table = done.stdout[done.stdout.index("| Protocol |"):].splitlines()
     assert table[0].startswith("| Protocol | Test set | MPJRE [deg] | MPJPE [cm] | MPJVE [cm/s] | Jitter [10^2 m/s^3]")
-    assert [row.split(" | ")[:2] for row in table[2:]] == [
-        ["| Protocol 1", "CMU+BMLrub+HDM05"], ["| Protocol 2", "Transitions_mocap"], ["| Protocol 2", "HumanEva"],
-        ["| Protocol 2", "all"]]
-    assert [row.split(" | ")[-1] for row in table[2:]] == ["3 |", "2 |", "2 |", "4 |"]
+    rows = [row.split(" | ")[:2] for row in table[2:]], [row.split(" | ")[-1] for row in table[2:]]
+    if protocol == "1":
+        assert train == {f"{t}_poses.npz" for tr, _ in OFFICIAL_LISTS.values() for t in tr}
+        assert test == {f"{t}_poses.npz" for _, te in OFFICIAL_LISTS.values() for t in te}
+        assert rows == ([["| Protocol 1", "CMU+BMLrub+HDM05"]], ["3 |"])
+    else:
+        assert {Path(r).parts[0] for r in train} == {"CMU", "BMLrub", "HDM05"} and len(train) == 8
+        assert {Path(r).parts[0] for r in test} == set(PROTOCOL_2_TEST) and len(test) == 4
+        assert "training without the subsets absent" in done.stderr
+        assert rows == ([["| Protocol 2", "Transitions_mocap"], ["| Protocol 2", "HumanEva"], ["| Protocol 2", "all"]],
+                        ["2 |", "2 |", "4 |"])
     assert (work / "table1.md").read_text().splitlines() == table
 
 
