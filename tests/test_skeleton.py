@@ -2,6 +2,9 @@ import numpy as np
 import pytest
 
 from avatarposer.geometry import skeleton as S
+from avatarposer.geometry.skeleton import (LEFT_WRIST, NEUTRAL_REST_JOINTS, PARENTS, RIGHT_WRIST, SOLE_BELOW_TOE,
+                                          STANDING_HEAD_RATIO, Skeleton, SkeletonError, rest_head_height,
+                                          scale_skeleton, sole_clearance)
 
 
 def test_tree_is_topologically_ordered_and_matches_names():
@@ -153,3 +156,52 @@ def test_joint_range_excess_is_the_angle_to_the_nearest_allowed_rotation():
     assert 1.0 < excess[3, elbow] < 1.4  # scipy's minimiser over the Euler box says 1.20
     assert np.delete(excess, [knee, elbow, spine2], axis=1).max() == 0
     np.testing.assert_allclose(S.joint_ranges_deg("right_hip"), [[-125, 30], [-45, 45], [-50, 30]])
+
+
+# ------------------------------------------------------------ body measures ---
+
+def test_sole_and_head_height_of_the_neutral_skeleton():
+    assert sole_clearance(NEUTRAL_REST_JOINTS) == pytest.approx(SOLE_BELOW_TOE)
+    # head joint 0.3526 m, toe joint -1.1437 m, sole 3 cm under the toe
+    assert rest_head_height(NEUTRAL_REST_JOINTS) == pytest.approx(0.352572 + 1.143690 + 0.03)
+    assert sole_clearance(1.2 * NEUTRAL_REST_JOINTS) == pytest.approx(1.2 * SOLE_BELOW_TOE)
+
+
+@pytest.mark.parametrize("head_height", [1.30, 1.55, 1.75])
+def test_scale_skeleton_is_uniform_and_meets_the_standing_head_height(head_height):
+    rest = scale_skeleton(NEUTRAL_REST_JOINTS, head_height)
+    assert STANDING_HEAD_RATIO * rest_head_height(rest) == pytest.approx(head_height, abs=1e-9)
+    ratio = Skeleton(rest).bone_lengths[1:] / Skeleton.neutral().bone_lengths[1:]
+    np.testing.assert_allclose(ratio, ratio[0], rtol=1e-12)
+    assert ratio[0] != pytest.approx(1.0)
+
+
+def test_scale_skeleton_arm_span_scales_only_the_arm_chains():
+    uniform = scale_skeleton(NEUTRAL_REST_JOINTS, 1.5)
+    span = 1.08 * np.linalg.norm(uniform[LEFT_WRIST] - uniform[RIGHT_WRIST])
+    rest = scale_skeleton(NEUTRAL_REST_JOINTS, 1.5, arm_span=span)
+    assert np.linalg.norm(rest[LEFT_WRIST] - rest[RIGHT_WRIST]) == pytest.approx(span, abs=1e-9)
+    arm = [16, 17, 18, 19, 20, 21]
+    others = [j for j in range(22) if j not in arm]
+    np.testing.assert_array_equal(rest[others], uniform[others])
+    lengths, base = Skeleton(rest).bone_lengths[arm], Skeleton(uniform).bone_lengths[arm]
+    np.testing.assert_allclose(lengths / base, (lengths / base)[0], rtol=1e-12)  # one factor for all six bones
+    assert (lengths / base)[0] > 1.08  # the collars do not grow, so the arms grow more than the span
+    # bone directions are kept
+    for j in arm:
+        d0 = uniform[j] - uniform[PARENTS[j]]
+        d1 = rest[j] - rest[PARENTS[j]]
+        np.testing.assert_allclose(d1 / np.linalg.norm(d1), d0 / np.linalg.norm(d0), atol=1e-12)
+
+
+@pytest.mark.parametrize("args, message", [
+    ((np.zeros((21, 3)), 1.5), "must be a finite (22, 3) array"),
+    ((NEUTRAL_REST_JOINTS, 0.0), "head_height must be a positive"),
+    ((NEUTRAL_REST_JOINTS, float("nan")), "head_height must be a positive"),
+    ((NEUTRAL_REST_JOINTS, 1.5, -1.0), "arm_span must be a positive"),
+    ((NEUTRAL_REST_JOINTS, 1.5, 3.5), "arm span 3.500 m is implausible"),
+    ((NEUTRAL_REST_JOINTS, 1.5, 0.3), "arm span 0.300 m is implausible"),
+])
+def test_scale_skeleton_rejects_bad_input(args, message):
+    with pytest.raises(SkeletonError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        scale_skeleton(*args)

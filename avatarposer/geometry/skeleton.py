@@ -1,4 +1,7 @@
-"""SMPL-22 skeleton: joint names, kinematic tree, joint sets and rest joints.
+"""SMPL-22 skeleton: joint names, kinematic tree, joint sets, rest joints, joint ranges and body measures.
+
+The body measures (:func:`rest_head_height`, :func:`scale_skeleton`, :func:`scale_arms`) turn a user's
+measured head height and arm span (``headset.calibration``) into a skeleton.
 
 Conventions, written once for the whole project:
 
@@ -396,3 +399,105 @@ def sole_clearance(rest_joints: np.ndarray) -> float:
     if rest.shape != (NUM_JOINTS, 3) or not np.isfinite(rest).all():
         raise SkeletonError(f"rest_joints must be a finite (22, 3) array [m], got shape {rest.shape}")
     return SOLE_BELOW_TOE * head_to_toe_span(rest) / head_to_toe_span(NEUTRAL_REST_JOINTS)
+
+
+# ------------------------------------------------------------ body measures ---
+# The body's size from its rest joints, and the template scaled to a user (``headset.calibration`` measures
+# the user; these turn the measures into a skeleton).
+
+# Standing head joint height / T-pose rest head joint height, both above the sole.
+# Measured with ``evaluate.ground_truth.measure_head_ratios`` on all 2612 training clips of the built
+# 60 fps Bandai Namco set (/tmp/data60/train.txt; one skeleton; 12 s of CPU): per clip,
+# the floor is its lowest foot joint over the clip minus ``sole_clearance`` (the clips
+# hover ~1.2 cm), and the median ratio is taken over the frames where the body stands
+# still and upright (head < 5 cm/s, wrists < 15 cm/s, pelvis-to-neck within 10 deg of
+# vertical, every foot joint within 3 cm of its standing-flat height, pelvis above 85 %
+# of its rest height); 1270 clips had >= 10 such frames. Median over those clips 0.9820
+# (10th-90th percentile 0.961-0.992; by style: "normal" 0.991, "elderly" 0.961):
+# neck flexion, a slight knee bend and a slouch.
+STANDING_HEAD_RATIO = 0.982
+ARM_SCALE_RANGE = (0.6, 1.6)  # arm chains scaled by a factor in this range, else the span is implausible
+ARM_CHAINS = ((13, *LEFT_ARM), (14, *RIGHT_ARM))  # collar, shoulder, elbow, wrist per side
+
+
+def rest_joints_array(rest_joints, what: str = "template_rest") -> np.ndarray:
+    """(22,3) float64 copy of ``rest_joints`` [m], or a :class:`SkeletonError` naming ``what``."""
+    rest = np.asarray(rest_joints, dtype=np.float64)
+    if rest.shape != (NUM_JOINTS, 3) or not np.isfinite(rest).all():
+        raise SkeletonError(f"{what} must be a finite (22, 3) array of rest joints [m], got shape {rest.shape}")
+    return rest
+
+
+def rest_head_height(rest_joints: np.ndarray) -> float:
+    """[m] head joint above the sole in the rest (T-)pose of (22,3) rest joints (body frame, y up)."""
+    rest = rest_joints_array(rest_joints, "rest_joints")
+    return head_to_toe_span(rest) + sole_clearance(rest)
+
+
+def _arm_scale(rest: np.ndarray, arm_span: float) -> float:
+    """Factor for both collar->wrist chains that makes the rest wrist-to-wrist distance ``arm_span``."""
+    (cl, *_, wl), (cr, *_, wr) = ARM_CHAINS
+    c = rest[cl] - rest[cr]
+    d = (rest[wl] - rest[cl]) - (rest[wr] - rest[cr])
+    # |c + a d| = arm_span, the positive root of a quadratic in a.
+    qa, qb, qc = d @ d, 2 * c @ d, c @ c - arm_span ** 2
+    disc = qb * qb - 4 * qa * qc
+    return (-qb + math.sqrt(disc)) / (2 * qa) if disc >= 0 else -1.0
+
+
+def scale_skeleton(template_rest: np.ndarray, head_height: float, arm_span: float | None = None,
+                   template_head_height: float | None = None) -> np.ndarray:
+    """The template skeleton scaled to a user.
+
+    Args:
+        template_rest: (22,3) [m] template rest joints, SMPL body frame (y up).
+        head_height: [m] the user's *standing* head joint height above the floor
+            (``Calibration.head_height``). The skeleton is scaled uniformly (about
+            the body-frame origin) so its rest head height above the sole
+            (:func:`rest_head_height`) is ``head_height / STANDING_HEAD_RATIO``.
+        arm_span: [m] wrist-to-wrist distance in a T-pose, or None. When given, the
+            collar->shoulder->elbow->wrist bones of both arms are scaled by one
+            factor so the rest wrists are ``arm_span`` apart; the rest keeps the
+            template's proportions.
+        template_head_height: [m] the template body's standing head height measured the
+            same way (``Predictor.training_head_height``); when given, the uniform scale is
+            ``head_height / template_head_height`` and ``STANDING_HEAD_RATIO`` is not used.
+
+    Returns:
+        (22,3) [m] the user's rest joints.
+    """
+    rest = rest_joints_array(template_rest)
+    if not (np.isfinite(head_height) and head_height > 0):
+        raise SkeletonError(f"head_height must be a positive number of metres, got {head_height}")
+    scaled = rest * uniform_scale(rest, head_height, template_head_height)
+    if arm_span is None:
+        return scaled
+    if not (np.isfinite(arm_span) and arm_span > 0):
+        raise SkeletonError(f"arm_span must be a positive number of metres or None, got {arm_span}")
+    a = _arm_scale(scaled, arm_span)
+    if not ARM_SCALE_RANGE[0] <= a <= ARM_SCALE_RANGE[1]:
+        uniform = np.linalg.norm(scaled[LEFT_WRIST] - scaled[RIGHT_WRIST])
+        raise SkeletonError(
+            f"arm span {arm_span:.3f} m is implausible for a head height of {head_height:.3f} m (the scaled skeleton's "
+            f"span is {uniform:.3f} m; arms would be scaled by {a:.2f}, allowed {ARM_SCALE_RANGE[0]}-{ARM_SCALE_RANGE[1]})")
+    return scale_arms(scaled, a)
+
+
+def uniform_scale(rest: np.ndarray, head_height: float, template_head_height: float | None) -> float:
+    """The factor :func:`scale_skeleton` scales the (22,3) ``rest`` joints by for a standing ``head_height`` [m]
+    (over ``template_head_height`` [m] when given, else over the rest head height times ``STANDING_HEAD_RATIO``)."""
+    if template_head_height is None:
+        return head_height / STANDING_HEAD_RATIO / rest_head_height(rest)
+    if not (np.isfinite(template_head_height) and template_head_height > 0):
+        raise SkeletonError(f"template_head_height must be a positive number of metres, got {template_head_height}")
+    return head_height / template_head_height
+
+
+def scale_arms(rest_joints: np.ndarray, factor: float) -> np.ndarray:
+    """(22,3) rest joints with both collar->shoulder->elbow->wrist chains scaled by ``factor``."""
+    rest = rest_joints_array(rest_joints, "rest_joints")
+    out = rest.copy()
+    for collar, *chain in ARM_CHAINS:
+        for parent, joint in zip((collar, *chain[:-1]), chain):
+            out[joint] = out[parent] + factor * (rest[joint] - rest[parent])
+    return out

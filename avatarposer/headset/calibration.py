@@ -49,9 +49,11 @@ import numpy as np
 from ..atomic import json_text, write_text
 from ..geometry.heading import facing_rotations_np
 from ..geometry.rotations import geodesic_angle_np
-from ..geometry.skeleton import (BODY_TO_WORLD, HEAD, LEFT_ARM, LEFT_WRIST, MAX_POSITION, MAX_REST_COORD, NUM_JOINTS,
-                                 RIGHT_ARM, RIGHT_WRIST, SOLE_BELOW_TOE, STANDING_HEIGHT_RANGE, InputError, Skeleton,
-                                 check_rest_plausible, clip_text, head_to_toe_span, sole_clearance)
+from ..geometry.skeleton import (ARM_CHAINS, ARM_SCALE_RANGE, BODY_TO_WORLD, HEAD, LEFT_WRIST, MAX_POSITION,
+                                 MAX_REST_COORD, NUM_JOINTS, RIGHT_WRIST, SOLE_BELOW_TOE, STANDING_HEAD_RATIO,
+                                 STANDING_HEIGHT_RANGE, InputError, Skeleton, SkeletonError, check_rest_plausible,
+                                 clip_text, rest_head_height, rest_joints_array, scale_arms, scale_skeleton,
+                                 sole_clearance, uniform_scale)
 from ..geometry.splines import true_runs
 
 if TYPE_CHECKING:  # devices.py imports nothing from here; imported lazily so this module loads on its own
@@ -73,17 +75,8 @@ __all__ = [
 # joint [m] for the neutral skeleton, scaled by the head-to-toe joint span for others; the
 # MuJoCo humanoid's foot geoms (mjcf/humanoid.py) use the same value.
 
-# Standing head joint height / T-pose rest head joint height, both above the sole.
-# Measured with ``evaluate.ground_truth.measure_head_ratios`` on all 2612 training clips of the built
-# 60 fps Bandai Namco set (/tmp/data60/train.txt; one skeleton; 12 s of CPU): per clip,
-# the floor is its lowest foot joint over the clip minus ``sole_clearance`` (the clips
-# hover ~1.2 cm), and the median ratio is taken over the frames where the body stands
-# still and upright (head < 5 cm/s, wrists < 15 cm/s, pelvis-to-neck within 10 deg of
-# vertical, every foot joint within 3 cm of its standing-flat height, pelvis above 85 %
-# of its rest height); 1270 clips had >= 10 such frames. Median over those clips 0.9820
-# (10th-90th percentile 0.961-0.992; by style: "normal" 0.991, "elderly" 0.961):
-# neck flexion, a slight knee bend and a slouch.
-STANDING_HEAD_RATIO = 0.982
+# STANDING_HEAD_RATIO (skeleton.py, re-exported here): standing head joint height over the T-pose rest head
+# height, both above the sole (0.982, measured on the training clips; see skeleton.py).
 
 # A capture that never stands still (``calibrate(require_still=False)``): the head height's
 # UPRIGHT_PERCENTILE-th percentile over the frames with the head upright (tilt at most
@@ -131,7 +124,6 @@ APOSE_MIN_ELEVATION_DEG = -60.0  # arms lowered at most this far (below horizont
 ARM_MAX_FORWARD_DEG = 30.0  # the arm's horizontal direction within this of the body's side axis
 ARM_MIN_EXTENSION = 0.85  # shoulder-to-wrist distance / the uniformly scaled skeleton's: a straight arm
 ARM_MAX_ASYMMETRY_DEG = 15.0  # left and right arm elevations within this of each other
-ARM_SCALE_RANGE = (0.6, 1.6)  # arm chains scaled by a factor in this range, else the span is implausible
 
 
 BODY_SCALE_RANGE = (0.1, 10.0)  # a calibration's body_scale: the user is 0.1-10 times the template's size
@@ -145,7 +137,6 @@ HEAD_SOURCES = ("standing", "moving", "height")
 CALIBRATION_FORMAT, CALIBRATION_VERSION = "avatarposer-calibration", 1
 _KEYS = ("format", "version", "floor_z", "head_height", "height", "arm_span", "body_scale", "rest_joints",
          "offsets", "residuals", "source", "floor_source", "head_source")
-_ARMS = ((13, *LEFT_ARM), (14, *RIGHT_ARM))  # collar, shoulder, elbow, wrist per side
 
 
 class CalibrationError(InputError):
@@ -156,83 +147,11 @@ class CalibrationError(InputError):
 # ------------------------------------------------------------- skeleton ---
 
 def _check_rest(rest_joints, what: str = "template_rest") -> np.ndarray:
-    rest = np.asarray(rest_joints, dtype=np.float64)
-    if rest.shape != (NUM_JOINTS, 3) or not np.isfinite(rest).all():
-        raise CalibrationError(f"{what} must be a finite (22, 3) array of rest joints [m], got shape {rest.shape}")
-    return rest
-
-
-def rest_head_height(rest_joints: np.ndarray) -> float:
-    """[m] head joint above the sole in the rest (T-)pose of (22,3) rest joints (body frame, y up)."""
-    rest = _check_rest(rest_joints, "rest_joints")
-    return head_to_toe_span(rest) + sole_clearance(rest)
-
-
-def _arm_scale(rest: np.ndarray, arm_span: float) -> float:
-    """Factor for both collar->wrist chains that makes the rest wrist-to-wrist distance ``arm_span``."""
-    (cl, *_, wl), (cr, *_, wr) = _ARMS
-    c = rest[cl] - rest[cr]
-    d = (rest[wl] - rest[cl]) - (rest[wr] - rest[cr])
-    # |c + a d| = arm_span, the positive root of a quadratic in a.
-    qa, qb, qc = d @ d, 2 * c @ d, c @ c - arm_span ** 2
-    disc = qb * qb - 4 * qa * qc
-    return (-qb + math.sqrt(disc)) / (2 * qa) if disc >= 0 else -1.0
-
-
-def scale_skeleton(template_rest: np.ndarray, head_height: float, arm_span: float | None = None,
-                   template_head_height: float | None = None) -> np.ndarray:
-    """The template skeleton scaled to a user.
-
-    Args:
-        template_rest: (22,3) [m] template rest joints, SMPL body frame (y up).
-        head_height: [m] the user's *standing* head joint height above the floor
-            (``Calibration.head_height``). The skeleton is scaled uniformly (about
-            the body-frame origin) so its rest head height above the sole
-            (:func:`rest_head_height`) is ``head_height / STANDING_HEAD_RATIO``.
-        arm_span: [m] wrist-to-wrist distance in a T-pose, or None. When given, the
-            collar->shoulder->elbow->wrist bones of both arms are scaled by one
-            factor so the rest wrists are ``arm_span`` apart; the rest keeps the
-            template's proportions.
-        template_head_height: [m] the template body's standing head height measured the
-            same way (``Predictor.training_head_height``); when given, the uniform scale is
-            ``head_height / template_head_height`` and ``STANDING_HEAD_RATIO`` is not used.
-
-    Returns:
-        (22,3) [m] the user's rest joints.
-    """
-    rest = _check_rest(template_rest)
-    if not (np.isfinite(head_height) and head_height > 0):
-        raise CalibrationError(f"head_height must be a positive number of metres, got {head_height}")
-    scaled = rest * _uniform_scale(rest, head_height, template_head_height)
-    if arm_span is None:
-        return scaled
-    if not (np.isfinite(arm_span) and arm_span > 0):
-        raise CalibrationError(f"arm_span must be a positive number of metres or None, got {arm_span}")
-    a = _arm_scale(scaled, arm_span)
-    if not ARM_SCALE_RANGE[0] <= a <= ARM_SCALE_RANGE[1]:
-        uniform = np.linalg.norm(scaled[LEFT_WRIST] - scaled[RIGHT_WRIST])
-        raise CalibrationError(
-            f"arm span {arm_span:.3f} m is implausible for a head height of {head_height:.3f} m (the scaled skeleton's "
-            f"span is {uniform:.3f} m; arms would be scaled by {a:.2f}, allowed {ARM_SCALE_RANGE[0]}-{ARM_SCALE_RANGE[1]})")
-    return scale_arms(scaled, a)
-
-
-def _uniform_scale(rest: np.ndarray, head_height: float, template_head_height: float | None) -> float:
-    if template_head_height is None:
-        return head_height / STANDING_HEAD_RATIO / rest_head_height(rest)
-    if not (np.isfinite(template_head_height) and template_head_height > 0):
-        raise CalibrationError(f"template_head_height must be a positive number of metres, got {template_head_height}")
-    return head_height / template_head_height
-
-
-def scale_arms(rest_joints: np.ndarray, factor: float) -> np.ndarray:
-    """(22,3) rest joints with both collar->shoulder->elbow->wrist chains scaled by ``factor``."""
-    rest = _check_rest(rest_joints, "rest_joints")
-    out = rest.copy()
-    for collar, *chain in _ARMS:
-        for parent, joint in zip((collar, *chain[:-1]), chain):
-            out[joint] = out[parent] + factor * (rest[joint] - rest[parent])
-    return out
+    """(22,3) float rest joints, or a CalibrationError (``skeleton.rest_joints_array``'s check)."""
+    try:
+        return rest_joints_array(rest_joints, what)
+    except SkeletonError as exc:
+        raise CalibrationError(str(exc)) from None
 
 
 REACH_PERCENTILE = 99  # arms must reach the controllers on all but the farthest 1 % of frames
@@ -266,10 +185,10 @@ def arm_factor_from_reach(local_rotmats: np.ndarray, trans: np.ndarray, rest_joi
 def _reach_needed(joints: np.ndarray, rest: np.ndarray, hand_targets: np.ndarray, percentile: float) -> float:
     """The larger over both arms of the ``percentile``-th percentile over frames of the distance from the
     posed shoulder ((T,22,3) ``joints``) to its controller ((T,2,3)), over the arm's rest length."""
-    shoulders = joints[:, [s for _, s, _, _ in _ARMS]]
+    shoulders = joints[:, [s for _, s, _, _ in ARM_CHAINS]]
     need = np.nanpercentile(np.linalg.norm(hand_targets - shoulders, axis=-1), percentile, axis=0)
     length = np.array([np.linalg.norm(rest[e] - rest[s]) + np.linalg.norm(rest[w] - rest[e])
-                       for _, s, e, w in _ARMS])
+                       for _, s, e, w in ARM_CHAINS])
     return float((need / length).max())
 
 
@@ -361,7 +280,7 @@ def fit_body(local_rotmats: np.ndarray, head_positions: np.ndarray, hand_targets
     rest = rest * scale
     pos, _, trans = posed(rest)
     ratios = []
-    for (_, shoulder, elbow, wrist), k in zip(_ARMS, (0, 1)):
+    for (_, shoulder, elbow, wrist), k in zip(ARM_CHAINS, (0, 1)):
         length = np.linalg.norm(rest[elbow] - rest[shoulder]) + np.linalg.norm(rest[wrist] - rest[elbow])
         reach = np.linalg.norm(pos[:, wrist] - pos[:, shoulder], axis=-1)
         tracked = np.linalg.norm(hands[:, k] - pos[:, shoulder], axis=-1)
@@ -808,13 +727,16 @@ def calibrate(signals: "TrackerSignals", template_rest: np.ndarray, *, floor_z: 
             f"{source}: the standing head is {head_height:.3f} m above the floor at z = {floor:.3f} m "
             f"({floor_source}), outside {HEAD_HEIGHT_RANGE[0]}-{HEAD_HEIGHT_RANGE[1]} m: is the user sitting or "
             f"crouching, or is the floor elsewhere? give the floor height or the user's height")
-    scale = _uniform_scale(rest, head_height, template_head_height)
+    try:
+        scale = uniform_scale(rest, head_height, template_head_height)
+    except SkeletonError as exc:  # a bad template_head_height
+        raise CalibrationError(f"{source}: {exc}") from None
 
     arm_span = _arm_span(times, pos, rot, head_speed, wrist_speed, (head_i, left_i, right_i), rest * scale,
                          window_seconds, max_head_speed, residuals)
     try:
         user_rest = scale_skeleton(rest, head_height, arm_span, template_head_height)
-    except CalibrationError as exc:  # an implausible span
+    except SkeletonError as exc:  # an implausible span
         raise CalibrationError(f"{source}: {exc}") from None
     if arm_span is not None:
         residuals["arm_span_fit_m"] = float(np.linalg.norm(user_rest[LEFT_WRIST] - user_rest[RIGHT_WRIST]) - arm_span)
@@ -858,7 +780,7 @@ def _arm_span(times, pos, rot, head_speed, wrist_speed, trackers, rest, window_s
     head_i, left_i, right_i = trackers
     body = _body_frames(rot[:, head_i], pos[:, head_i])  # (T,3,3)
     arms = []  # per side: wrist world (T,3), shoulder world (T,3), arm in body axes (T,3)
-    for (_, shoulder, _, wrist), k in zip(_ARMS, (left_i, right_i)):
+    for (_, shoulder, _, wrist), k in zip(ARM_CHAINS, (left_i, right_i)):
         s = pos[:, head_i] + body @ (rest[shoulder] - rest[HEAD])
         arms.append((pos[:, k], s, np.einsum("tji,tj->ti", body, pos[:, k] - s)))
     side = np.array([1.0, -1.0])  # the left arm points to body +x, the right to -x
@@ -866,7 +788,7 @@ def _arm_span(times, pos, rot, head_speed, wrist_speed, trackers, rest, window_s
     forward = np.stack([a[2][:, 2] for a in arms], 1)
     reach = np.stack([np.linalg.norm(a[2], axis=-1) for a in arms], 1)
     elevation = np.degrees(np.arcsin(np.clip(np.stack([a[2][:, 1] for a in arms], 1) / reach, -1, 1)))
-    rest_reach = np.array([np.linalg.norm(rest[w] - rest[s]) for _, s, _, w in _ARMS])
+    rest_reach = np.array([np.linalg.norm(rest[w] - rest[s]) for _, s, _, w in ARM_CHAINS])
     ok = ((lateral > 0) & (np.degrees(np.arctan2(np.abs(forward), lateral)) <= ARM_MAX_FORWARD_DEG)
           & (elevation >= APOSE_MIN_ELEVATION_DEG) & (elevation <= TPOSE_MAX_ELEVATION_DEG)
           & (reach >= ARM_MIN_EXTENSION * rest_reach)).all(1)
@@ -884,7 +806,7 @@ def _arm_span(times, pos, rot, head_speed, wrist_speed, trackers, rest, window_s
         span = float(np.median(np.linalg.norm(arms[0][0][sl] - arms[1][0][sl], axis=-1)))
     else:  # A-pose: each arm raised to the skeleton's T-pose direction about its shoulder, keeping its reach
         tpose = [a[1][sl] + (body[sl] @ (rest[wr] - rest[sh])) * (reach[sl, i] / rest_reach[i])[:, None]
-                 for i, (a, (_, sh, _, wr)) in enumerate(zip(arms, _ARMS))]
+                 for i, (a, (_, sh, _, wr)) in enumerate(zip(arms, ARM_CHAINS))]
         span = float(np.median(np.linalg.norm(tpose[0] - tpose[1], axis=-1)))
     residuals.update({"arm_elevation_deg": elev, "arm_asymmetry_m": float(np.abs(reach[sl, 0] - reach[sl, 1]).mean()),
                       "arm_window_start_s": w.time, "arm_wrist_speed_m_s": w.wrist_speed})
