@@ -61,9 +61,9 @@ from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from avatarposer.errors import AvatarPoserError
-from avatarposer.geometry.skeleton import foot_shape, head_to_toe_span, sole_clearance
 from avatarposer.geometry.skeleton import (FOOT_JOINTS, JOINT_NAMES, JOINT_RANGES_DEG, NEUTRAL_REST_JOINTS, PARENTS,
-                                  SOLE_BELOW_TOE, Skeleton, check_rest_plausible, joint_ranges_deg)
+                                           SOLE_BELOW_TOE, Skeleton, check_rest_plausible, foot_shape, head_to_toe_span,
+                                           joint_ranges_deg, sole_clearance)
 
 
 def _depth_first(j: int = 0) -> list[int]:

@@ -83,15 +83,13 @@ from scipy.optimize import nnls
 
 from avatarposer.data.contact import contact_mask
 from avatarposer.errors import AvatarPoserError
-from avatarposer.evaluate.metrics import MIN_FRAMES as JITTER_MIN_FRAMES
-from avatarposer.evaluate.metrics import jerk_per_frame
+from avatarposer.evaluate.metrics import MIN_FRAMES as JITTER_MIN_FRAMES, jerk_per_frame
 from avatarposer.data.motion import Motion
 from avatarposer.geometry.rotations import quaternion_to_matrix_np
 from avatarposer.geometry.skeleton import Skeleton
 from mjcf.humanoid import FOOT_GEOMS, body_weight, compile_humanoid
 
-from .replay import (CHUNK_FRAMES, NQ_HINGE, Chunk, KinematicReplay, Trajectory, check_motion, chunks,
-                     poses_to_qpos)
+from .replay import CHUNK_FRAMES, NQ_HINGE, Chunk, KinematicReplay, Trajectory, check_motion, chunks, poses_to_qpos
 from .thresholds import Thresholds
 
 KINEMATIC_KEYS: tuple[str, ...] = (

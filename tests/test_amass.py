@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from avatarposer.data.amass import (AmassFileError, cross_dataset_split, is_amass_file, load_amass, read_split_list,
-                               subset_files)
+                                    subset_files)
 from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS, PARENTS
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from avatarposer.evaluate.protocols import (PROTOCOL_2_TEST, PROTOCOL_2_TRAIN, AmassProtocolError, localize_split_list,
-                                   official_name, subset_folder, table_1, write_protocol_lists)
+                                            official_name, subset_folder, table_1, write_protocol_lists)
 from avatarposer.errors import AvatarPoserError
 from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS, PARENTS
 

@@ -4,8 +4,8 @@ import math
 import numpy as np
 import torch
 
-from avatarposer.data.augment import (NONE, Augmentation, corrupt_trackers, curve_path, interpolate_windows, mirror, rotate_heading,
-                                 scale_bodies, time_warp)
+from avatarposer.data.augment import (NONE, Augmentation, corrupt_trackers, curve_path, interpolate_windows, mirror,
+                                      rotate_heading, scale_bodies, time_warp)
 from avatarposer.geometry.fk import forward_kinematics
 from avatarposer.geometry.rotations import axis_angle_to_matrix, matrix_to_quaternion
 from avatarposer.geometry.skeleton import MIRRORED_JOINTS

@@ -22,7 +22,7 @@ from avatarposer.geometry.fk import forward_kinematics_np
 from avatarposer.data.motion import Motion
 from avatarposer.geometry.rotations import axis_angle_to_matrix_np, matrix_to_quaternion_np
 from avatarposer.geometry.skeleton import (BODY_TO_WORLD, FOOT_JOINTS, HEAD, LEFT_WRIST, NEUTRAL_REST_JOINTS, PARENTS,
-                                  RIGHT_WRIST, Skeleton)
+                                           RIGHT_WRIST, Skeleton)
 from avatarposer.data.synthetic import GROUND_CLEARANCE, synthetic_motion
 
 FPS = 60.0

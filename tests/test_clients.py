@@ -42,8 +42,8 @@ from avatarposer.live.server import BackgroundServer, LiveServer
 from avatarposer.learn.checkpoint import load_checkpoint
 from avatarposer.data.motion import Motion
 from avatarposer.data.retarget import UNIT_SCALES, Y_UP_TO_Z_UP, export_bvh
-from avatarposer.geometry.rotations import (axis_angle_to_matrix_np, axis_angle_to_quaternion_np, matrix_to_quaternion_np,
-                                   quat_wxyz_to_xyzw)
+from avatarposer.geometry.rotations import (axis_angle_to_matrix_np, axis_angle_to_quaternion_np,
+                                            matrix_to_quaternion_np, quat_wxyz_to_xyzw)
 from avatarposer.geometry.skeleton import BODY_TO_WORLD, JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS, Skeleton
 from avatarposer.data.synthetic import synthetic_motion
 

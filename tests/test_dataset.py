@@ -12,7 +12,7 @@ import pytest
 from avatarposer.data import dataset
 from avatarposer.cli import main
 from avatarposer.data.dataset import (DatasetError, build_dataset, load_motion_file, read_dataset_list, read_manifest,
-                                 split_names)
+                                      split_names)
 from avatarposer.data.motion import Motion
 from avatarposer.data.synthetic import synthetic_motion
 

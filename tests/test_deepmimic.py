@@ -16,15 +16,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
 from avatarposer.cli import main
 from avatarposer.data.dataset import build_dataset, load_motion_file
 from avatarposer.data.deepmimic import (HUMANOID3D, MAPPED_JOINTS, POSITION_MAP, DeepMimicError, clip_rate,
-                                   deepmimic_rest_joints, humanoid3d, is_deepmimic_file, load_deepmimic,
-                                   load_deepmimic_character, read_deepmimic_frames, save_deepmimic)
+                                        deepmimic_rest_joints, humanoid3d, is_deepmimic_file, load_deepmimic,
+                                        load_deepmimic_character, read_deepmimic_frames, save_deepmimic)
 from avatarposer.data.floor import floor_height, sole_points
 from avatarposer.data.motion import Motion
 from avatarposer.geometry.skeleton import BODY_TO_WORLD, JOINT_NAMES, check_rest_plausible

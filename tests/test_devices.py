@@ -6,7 +6,7 @@ import pytest
 from avatarposer.headset import devices as D
 from avatarposer.data.motion import Motion
 from avatarposer.geometry.rotations import (matrix_to_axis_angle_np, matrix_to_quaternion_np, quat_wxyz_to_xyzw,
-                                   quat_xyzw_to_wxyz, quaternion_to_matrix_np)
+                                            quat_xyzw_to_wxyz, quaternion_to_matrix_np)
 from avatarposer.geometry.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS, TRACKED_JOINTS
 
 DEVICE_CONVENTIONS = D.DEVICE_CONVENTIONS

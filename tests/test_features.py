@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from avatarposer.headset.features import (FEATURE_DIM, TrackerLogError, TrackerSignals, feature_slices, load_tracker_log,
-                                  motion_features, nominal_fps, num_inputs_of, save_tracker_log, tracked_joints,
-                                  tracker_features)
+from avatarposer.headset.features import (FEATURE_DIM, TrackerLogError, TrackerSignals, feature_slices,
+                                          load_tracker_log, motion_features, nominal_fps, num_inputs_of,
+                                          save_tracker_log, tracked_joints, tracker_features)
 from avatarposer.data.motion import Motion
 from avatarposer.geometry.rotations import axis_angle_to_matrix_np, matrix_to_rot6d_np
 from avatarposer.geometry.skeleton import BODY_TO_WORLD, NEUTRAL_REST_JOINTS

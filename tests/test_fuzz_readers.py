@@ -26,8 +26,7 @@ import numpy as np
 import pytest
 import scipy.sparse
 import torch
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from avatarposer.data.amass import AmassFileError, load_amass
 from avatarposer.data.body_model import BodyModelError, load_body_model
@@ -41,8 +40,8 @@ from avatarposer.learn.checkpoint import CheckpointError, checkpoint_state, load
 from avatarposer.data.motion import Motion, MotionFileError
 from avatarposer.data.retarget import RetargetError, export_bvh, load_joint_map, retarget_bvh
 from avatarposer.geometry.skeleton import (FPS_RANGE, HEAD, JOINT_NAMES, MAX_BVH_JOINTS, MAX_FRAMES, MAX_MESSAGE_CHARS,
-                                  MAX_POSITION, MAX_REST_COORD, MAX_ROOT_SPEED, MAX_ROTVEC_NORM, NEUTRAL_REST_JOINTS,
-                                  PARENTS, check_rest_plausible, check_root_speed)
+                                           MAX_POSITION, MAX_REST_COORD, MAX_ROOT_SPEED, MAX_ROTVEC_NORM,
+                                           NEUTRAL_REST_JOINTS, PARENTS, check_rest_plausible, check_root_speed)
 from avatarposer.data.synthetic import synthetic_motion
 from sim_eval.export import ExportFileError, export_phc, load_phc
 

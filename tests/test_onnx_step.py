@@ -17,7 +17,7 @@ from avatarposer.learn.networks import build_model
 from avatarposer.learn.checkpoint import load_checkpoint, save_weights
 from avatarposer.data.motion import Motion
 from avatarposer.learn.onnx_step import (OnnxStep, OnnxStepError, cache_shape, export_step_onnx, input_names,
-                                   output_names, read_metadata, session_options, step_graph)
+                                         output_names, read_metadata, session_options, step_graph)
 from avatarposer.geometry.skeleton import NEUTRAL_REST_JOINTS
 from avatarposer.data.synthetic import synthetic_motion
 

@@ -13,10 +13,10 @@ from avatarposer.data import retarget
 from avatarposer.data.bvh import parse_bvh, write_bvh
 from avatarposer.data.motion import Motion
 from avatarposer.data.retarget import (RetargetError, bvh_global_positions, calibrate_tpose, detect_joint_map,
-                                  export_bvh, load_joint_map, repair_impossible_rotations, retarget_bvh)
+                                       export_bvh, load_joint_map, repair_impossible_rotations, retarget_bvh)
 from avatarposer.geometry.rotations import geodesic_angle_np, matrix_to_axis_angle_np
 from avatarposer.geometry.skeleton import (BODY_TO_WORLD, HINGE_FLEXION_AXES, JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS,
-                                  Skeleton, joint_range_excess_deg)
+                                           Skeleton, joint_range_excess_deg)
 
 CMU_NAMES = {
     "pelvis": "Hips", "left_hip": "LeftUpLeg", "right_hip": "RightUpLeg", "spine1": "LowerBack",

@@ -3,8 +3,8 @@ import pytest
 
 from avatarposer.geometry import skeleton as S
 from avatarposer.geometry.skeleton import (LEFT_WRIST, NEUTRAL_REST_JOINTS, PARENTS, RIGHT_WRIST, SOLE_BELOW_TOE,
-                                          STANDING_HEAD_RATIO, Skeleton, SkeletonError, rest_head_height,
-                                          scale_skeleton, sole_clearance)
+                                           STANDING_HEAD_RATIO, Skeleton, SkeletonError, rest_head_height,
+                                           scale_skeleton, sole_clearance)
 
 
 def test_tree_is_topologically_ordered_and_matches_names():

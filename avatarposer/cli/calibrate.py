@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry.skeleton import MAX_POSITION
-from ..headset.calibration import (HEAD_HEIGHT_RANGE, HEAD_JOINT_FRACTION, MAX_HEAD_SPEED, MAX_HEAD_TILT_DEG, MAX_WRIST_SPEED,
-                           TPOSE_MAX_ELEVATION_DEG, Calibration, calibrate, rest_head_height)
+from ..headset.calibration import (HEAD_HEIGHT_RANGE, HEAD_JOINT_FRACTION, MAX_HEAD_SPEED, MAX_HEAD_TILT_DEG,
+                                   MAX_WRIST_SPEED, TPOSE_MAX_ELEVATION_DEG, Calibration, calibrate, rest_head_height)
 from ._types import float_in, positive_float
 
 _FLOOR_HOW = {"controller": "a controller lying on the floor", "given": "--floor", "height": "from --height",

@@ -18,11 +18,10 @@ from ..atomic import write_json, write_text
 from ..data.motion import DEFAULT_FPS
 from ..errors import AvatarPoserError
 from ..evaluate import runner as evaluate
-from ..evaluate.metrics import aggregate
-from ..evaluate.metrics import markdown_table
+from ..evaluate.metrics import aggregate, markdown_table
 from ..evaluate.runner import (BASELINES, CleanedPredictor, MotionPredictor, Plausibility, compare, content_report,
-                        evenly_spaced, fit_baselines, ground_truth_rows, ik_comparison, load_motions, motion_files,
-                        report, tracking_report)
+                               evenly_spaced, fit_baselines, ground_truth_rows, ik_comparison, load_motions,
+                               motion_files, report, tracking_report)
 from ..geometry.ik import IK_METHODS
 from ..learn.predictor import DEVICES
 from ._types import MAX_COUNT, MAX_MINUTES, MAX_PROCESSES, non_negative_int, one_of, positive_float, positive_int, seed

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..atomic import atomic_path
 from ..geometry.skeleton import (FPS_RANGE, MAX_BVH_JOINTS, MAX_POSITION, MAX_REST_COORD, MAX_ROTVEC_NORM, InputError,
-                       axis_rotations, clip_text)
+                                 axis_rotations, clip_text)
 
 CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
 

@@ -68,9 +68,10 @@ from scipy.spatial.transform import Rotation
 from ..atomic import write_text
 from ..geometry.fk import tree_fk
 from ..geometry.rotations import (axis_angle_to_matrix_np, matrix_to_quaternion_np, quat_wxyz_to_xyzw,
-                        quaternion_to_matrix_np)
-from ..geometry.skeleton import (BODY_TO_WORLD, BONE_LENGTH_RANGE, FPS_RANGE, MAX_FRAMES, MAX_POSITION, MAX_RESAMPLE_RATIO,
-                       MAX_REST_COORD, MAX_ROTVEC_NORM, NEUTRAL_REST_JOINTS, NUM_JOINTS, clip_text, joint_index)
+                                  quaternion_to_matrix_np)
+from ..geometry.skeleton import (BODY_TO_WORLD, BONE_LENGTH_RANGE, FPS_RANGE, MAX_FRAMES, MAX_POSITION,
+                                 MAX_RESAMPLE_RATIO, MAX_REST_COORD, MAX_ROTVEC_NORM, NEUTRAL_REST_JOINTS, NUM_JOINTS,
+                                 clip_text, joint_index)
 from ..geometry.splines import interpolate_positions, interpolate_rotations
 from .motion import DEFAULT_FPS, Motion, MotionFileError
 

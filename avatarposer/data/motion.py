@@ -16,9 +16,9 @@ from scipy.spatial.transform import Rotation
 from ..atomic import atomic_path
 from ..geometry.fk import forward_kinematics_np
 from ..geometry.rotations import axis_angle_to_matrix_np
-from ..geometry.skeleton import MAX_FRAMES, MAX_RESAMPLE_RATIO
-from ..geometry.skeleton import (FPS_RANGE, MAX_POSITION, MAX_REST_COORD, MAX_ROTVEC_NORM, NUM_JOINTS, InputError, Skeleton,
-                       check_rest_plausible, check_root_speed)
+from ..geometry.skeleton import (FPS_RANGE, MAX_FRAMES, MAX_POSITION, MAX_RESAMPLE_RATIO, MAX_REST_COORD,
+                                 MAX_ROTVEC_NORM, NUM_JOINTS, InputError, Skeleton, check_rest_plausible,
+                                 check_root_speed)
 from ..geometry.splines import interpolate_positions, interpolate_rotations
 from .npz import read_npz_headers
 

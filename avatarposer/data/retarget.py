@@ -80,8 +80,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..geometry.fk import tree_fk
-from ..geometry.skeleton import (BODY_TO_WORLD, InputError, FOOT_JOINTS, FPS_RANGE, HEAD, HINGE_FLEXION_AXES, JOINT_NAMES,
-                       NEUTRAL_REST_JOINTS, NUM_JOINTS, PARENTS, joint_range_excess_deg, joint_ranges_deg)
+from ..geometry.skeleton import (BODY_TO_WORLD, InputError, FOOT_JOINTS, FPS_RANGE, HEAD, HINGE_FLEXION_AXES,
+                                 JOINT_NAMES, NEUTRAL_REST_JOINTS, NUM_JOINTS, PARENTS, joint_range_excess_deg,
+                                 joint_ranges_deg)
 from ..geometry.splines import slerp, true_runs
 from .bvh import BvhError, BvhFile, parse_bvh, write_bvh
 from .floor import place_on_floor, planted_mask

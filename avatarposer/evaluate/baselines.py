@@ -36,8 +36,8 @@ from ..geometry.fk import forward_kinematics, forward_kinematics_np
 from ..geometry.heading import facing_rotations_np
 from ..geometry.ik import IK_METHODS, two_bone_ik
 from ..geometry.rotations import matrix_to_axis_angle_np, matrix_to_rot6d, rot6d_to_matrix
-from ..geometry.skeleton import (BODY_TO_WORLD, FOOT_JOINTS, HEAD, LEFT_ARM, NECK, NUM_JOINTS, PELVIS, RIGHT_ARM, SPINE_JOINTS,
-                       TRACKED_JOINTS, Skeleton)
+from ..geometry.skeleton import (BODY_TO_WORLD, FOOT_JOINTS, HEAD, LEFT_ARM, NECK, NUM_JOINTS, PELVIS, RIGHT_ARM,
+                                 SPINE_JOINTS, TRACKED_JOINTS, Skeleton)
 from ..headset.features import FEATURE_DIM, TrackerSignals, feature_slices, tracker_features
 
 # ------------------------------------------------------------ helpers ---

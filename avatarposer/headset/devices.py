@@ -39,8 +39,8 @@ import numpy as np
 import torch
 
 from ..errors import AvatarPoserError
-from ..geometry.rotations import (matrix_to_quaternion_np, quat_wxyz_to_xyzw, quat_xyzw_to_wxyz, quaternion_conjugate_np,
-                        quaternion_multiply_np, quaternion_to_matrix)
+from ..geometry.rotations import (matrix_to_quaternion_np, quat_wxyz_to_xyzw, quat_xyzw_to_wxyz,
+                                  quaternion_conjugate_np, quaternion_multiply_np, quaternion_to_matrix)
 from ..geometry.skeleton import BODY_TO_WORLD, TRACKED_JOINTS
 
 CONVENTIONS: tuple[str, ...] = ("world", "openxr", "webxr", "openvr", "unity")

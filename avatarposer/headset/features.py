@@ -30,7 +30,7 @@ from ..data.npz import read_npz_headers
 from ..errors import AvatarPoserError
 from ..geometry.rotations import matrix_to_quaternion_np, matrix_to_rot6d, quaternion_to_matrix_np
 from ..geometry.skeleton import (FPS_RANGE, JOINT_NAMES, MAX_FRAMES, MAX_POSITION, MAX_ROOT_SPEED, TRACKED_JOINTS,
-                       TRACKED_JOINTS_WITH_PELVIS, InputError, clip_text)
+                                 TRACKED_JOINTS_WITH_PELVIS, InputError, clip_text)
 
 FEATURE_DIM = {3: 54, 4: 72}
 

@@ -24,8 +24,8 @@ from scipy.spatial.transform import Rotation
 
 from ..data.motion import DEFAULT_FPS, Motion
 from ..errors import AvatarPoserError
-from ..geometry.splines import (MIN_SPLINE_SAMPLES, interpolate_linear, interpolate_positions, interpolate_rotations, locate,
-                      slerp)
+from ..geometry.splines import (MIN_SPLINE_SAMPLES, interpolate_linear, interpolate_positions, interpolate_rotations,
+                                locate, slerp)
 from .features import TrackerSignals, nominal_fps
 
 GAP_SECONDS = 0.1  # [s] a longer interval between samples is a gap (issue 7: "gaps over 100 ms are flagged")

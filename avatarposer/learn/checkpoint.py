@@ -14,8 +14,7 @@ import torch
 from torch import nn
 
 from ..atomic import atomic_path
-from ..geometry.skeleton import NUM_JOINTS
-from ..geometry.skeleton import InputError, check_rest_plausible
+from ..geometry.skeleton import NUM_JOINTS, InputError, check_rest_plausible
 from ..headset.features import num_inputs_of
 
 from .networks import AvatarPoser, _short, build_model, check_model_args, model_name

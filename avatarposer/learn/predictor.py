@@ -12,8 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..data.contact import DEFAULT_RULE as DEFAULT_CONTACT_RULE
-from ..data.contact import apply_floor_contact
+from ..data.contact import DEFAULT_RULE as DEFAULT_CONTACT_RULE, apply_floor_contact
 from ..data.motion import DEFAULT_FPS, Motion
 from ..errors import AvatarPoserError
 from ..geometry.fk import forward_kinematics

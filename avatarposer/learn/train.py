@@ -48,16 +48,14 @@ from pathlib import Path
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
-from torch import distributed as dist
-from torch import nn
+from torch import distributed as dist, nn
 from torch.nn import functional as F
 from torch.nn.parallel import DistributedDataParallel
 
 from ..atomic import atomic_path, write_text
 from ..config import config_from_dict
-from ..data.augment import NONE as NO_AUGMENTATION
-from ..data.augment import (Augmentation, corrupt_trackers, curve_path, interpolate_windows, mirror, rotate_heading,
-                      scale_bodies, time_warp)
+from ..data.augment import (Augmentation, NONE as NO_AUGMENTATION, corrupt_trackers, curve_path, interpolate_windows,
+                            mirror, rotate_heading, scale_bodies, time_warp)
 from ..data.dataset import read_dataset_list
 from ..data.motion import DEFAULT_FPS, Motion
 from ..errors import AvatarPoserError
