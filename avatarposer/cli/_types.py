@@ -19,6 +19,9 @@ from ..geometry.skeleton import clip_text
 MAX_SEED = 2**32 - 1  # numpy's legacy seeding and most RNGs take 32-bit seeds
 # Processes or threads of one command: more than 4 per core only adds switching (at least 4, at most 64).
 MAX_PROCESSES = max(4, min(64, 4 * (os.cpu_count() or 1)))
+# The tracker's rollout threads by default: one per core (mujoco.rollout; the results do not depend on it, and
+# on this quiet 2-core machine 2 threads track a walk in 24.4 wall s per simulated s against 47.6 on one).
+ROLLOUT_THREADS = min(os.cpu_count() or 1, 8)
 MAX_COUNT = 10**9  # steps, sequences and other counts: a billion is beyond any run of this project
 MAX_MINUTES = 30 * 24 * 60.0  # [min] wall-clock budgets: 30 days
 _MAX_SHOWN = 24  # about this many characters of a rejected value are echoed in the error

@@ -24,7 +24,8 @@ from ..evaluate.runner import (BASELINES, CleanedPredictor, MotionPredictor, Pla
                                motion_files, report, tracking_report)
 from ..geometry.ik import IK_METHODS
 from ..learn.predictor import DEVICES
-from ._types import MAX_COUNT, MAX_MINUTES, MAX_PROCESSES, non_negative_int, one_of, positive_float, positive_int, seed
+from ._types import (MAX_COUNT, MAX_MINUTES, MAX_PROCESSES, ROLLOUT_THREADS, non_negative_int, one_of, positive_float,
+                     positive_int, seed)
 from .track import MAX_HORIZON, MAX_SAMPLES
 
 
@@ -77,8 +78,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="MPPI rollouts per replan of --track (default: the tracker's, 32)")
     parser.add_argument("--track-horizon", type=positive_float(MAX_HORIZON, "s"), default=None,
                         help="MPPI horizon [s] of --track (default: the tracker's, 0.5)")
-    parser.add_argument("--track-threads", type=non_negative_int(MAX_PROCESSES), default=0,
-                        help=f"rollout threads of --track, 0-{MAX_PROCESSES} (0: the calling thread)")
+    parser.add_argument("--track-threads", type=non_negative_int(MAX_PROCESSES), default=ROLLOUT_THREADS,
+                        help=f"rollout threads of --track, 0-{MAX_PROCESSES} (default {ROLLOUT_THREADS}, one per core; "
+                             "0: the calling thread)")
     parser.add_argument("--track-seed", type=seed(), default=0, help="planner noise seed of --track (0)")
 
 

@@ -14,8 +14,8 @@ import argparse
 from pathlib import Path
 
 from ..errors import AvatarPoserError
-from ._types import (MAX_PROCESSES, fraction, non_negative_float, non_negative_int, positive_float, positive_int,
-                     seed)
+from ._types import (MAX_PROCESSES, ROLLOUT_THREADS, fraction, non_negative_float, non_negative_int, positive_float,
+                     positive_int, seed)
 
 MAX_SECONDS = 3600.0  # [s] tracked motion: an hour
 MAX_BLEND = 10.0  # [s] cross-fade between stitched clips
@@ -55,8 +55,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                              "into whole frames: 60, 30, 20, 15, ...)")
     parser.add_argument("--decay", type=fraction(low_open=True), default=planner.decay,
                         help=f"warm-start decay per replan, in (0, 1] ({planner.decay:g})")
-    parser.add_argument("--threads", type=non_negative_int(MAX_PROCESSES), default=0,
-                        help=f"rollout threads, 0-{MAX_PROCESSES} (0: the calling thread)")
+    parser.add_argument("--threads", type=non_negative_int(MAX_PROCESSES), default=ROLLOUT_THREADS,
+                        help=f"rollout threads, 0-{MAX_PROCESSES} (default {ROLLOUT_THREADS}, one per core; 0: the "
+                             "calling thread; the result does not depend on it)")
     parser.add_argument("--torque-feedforward", action="store_true",
                         help="add the reference's support torques (inverse dynamics, the ground carrying the "
                         "body through the stance feet) to the servo targets")
