@@ -3,7 +3,7 @@
 Names are imported lazily, so ``import sim_eval.render`` can choose the GL
 backend (``MUJOCO_GL``) before anything imports ``mujoco``.
 """
-import importlib
+from avatarposer._lazy import lazy_exports
 
 _EXPORTS = {
     "DYNAMIC_KEYS": "metrics", "KINEMATIC_KEYS": "metrics", "PlausibilityReport": "metrics",
@@ -12,9 +12,4 @@ _EXPORTS = {
     "replay_kinematics": "replay", "Thresholds": "thresholds",
 }
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
-    raise AttributeError(f"module 'sim_eval' has no attribute {name!r}")
+__getattr__ = lazy_exports(__name__, _EXPORTS)

@@ -20,7 +20,7 @@ PACKAGES = ("avatarposer", "mjcf", "sim_eval")
 CLI = "avatarposer.cli"
 # The core's rooms, lowest floor first: a room imports only from its own floor and those below.
 FLOORS = (
-    ("avatarposer.errors", "avatarposer.config", "avatarposer.atomic", "avatarposer._moved"),
+    ("avatarposer.errors", "avatarposer.config", "avatarposer.atomic", "avatarposer._moved", "avatarposer._lazy"),
     ("avatarposer.geometry",),
     ("avatarposer.data",),
     ("avatarposer.headset",),

@@ -8,10 +8,13 @@
 * ``dataset``: ``data build`` (a folder of clips -> a 60 fps data set with split lists); ``synthetic``
   (generated walks for tests and the demo); ``augment`` (training-time augmentation).
 """
-from .contact import ContactRule, FloorContact, apply_floor_contact
-from .dataset import build_dataset, load_motion_file
-from .motion import Motion, MotionFileError
-from .retarget import RetargetError, export_bvh, retarget_bvh
+from .._lazy import lazy_exports
 
-__all__ = ["ContactRule", "FloorContact", "Motion", "MotionFileError", "RetargetError", "apply_floor_contact",
-           "build_dataset", "export_bvh", "load_motion_file", "retarget_bvh"]
+_EXPORTS = {
+    "ContactRule": "contact", "FloorContact": "contact", "apply_floor_contact": "contact",
+    "build_dataset": "dataset", "load_motion_file": "dataset",
+    "Motion": "motion", "MotionFileError": "motion",
+    "RetargetError": "retarget", "export_bvh": "retarget", "retarget_bvh": "retarget",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__ = lazy_exports(__name__, _EXPORTS)

@@ -8,7 +8,11 @@
 * ``ground_truth``: the calibration estimator run on clean mocap (the true body scale, the training
   body's standing head height).
 """
-from .metrics import markdown_table, sequence_metrics
-from .runner import compare, evaluate, load_motions, motion_files, report
+from .._lazy import lazy_exports
 
-__all__ = ["compare", "evaluate", "load_motions", "markdown_table", "motion_files", "report", "sequence_metrics"]
+_EXPORTS = {
+    "markdown_table": "metrics", "sequence_metrics": "metrics",
+    "compare": "runner", "evaluate": "runner", "load_motions": "runner", "motion_files": "runner", "report": "runner",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__ = lazy_exports(__name__, _EXPORTS)

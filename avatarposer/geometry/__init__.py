@@ -10,12 +10,15 @@ numpy (and torch for the batched network-side versions) only; every other subpac
 * ``heading``: the yaw of a body frame and rotations about z.
 * ``ik``: analytic two-bone IK of the arms and legs.
 """
-from .fk import forward_kinematics, forward_kinematics_np
-from .heading import heading_angle_np, heading_cos_sin, yaw_matrix, yaw_matrix_np
-from .ik import refine_arms, two_bone_ik
-from .skeleton import (BODY_TO_WORLD, JOINT_NAMES, NEUTRAL_REST_JOINTS, NUM_JOINTS, PARENTS, Skeleton, SkeletonError,
-                       joint_index)
+from .._lazy import lazy_exports
 
-__all__ = ["BODY_TO_WORLD", "JOINT_NAMES", "NEUTRAL_REST_JOINTS", "NUM_JOINTS", "PARENTS", "Skeleton", "SkeletonError",
-           "forward_kinematics", "forward_kinematics_np", "heading_angle_np", "heading_cos_sin", "joint_index",
-           "refine_arms", "two_bone_ik", "yaw_matrix", "yaw_matrix_np"]
+_EXPORTS = {
+    "forward_kinematics": "fk", "forward_kinematics_np": "fk",
+    "heading_angle_np": "heading", "heading_cos_sin": "heading", "yaw_matrix": "heading", "yaw_matrix_np": "heading",
+    "refine_arms": "ik", "two_bone_ik": "ik",
+    "BODY_TO_WORLD": "skeleton", "JOINT_NAMES": "skeleton", "NEUTRAL_REST_JOINTS": "skeleton",
+    "NUM_JOINTS": "skeleton", "PARENTS": "skeleton", "Skeleton": "skeleton", "SkeletonError": "skeleton",
+    "joint_index": "skeleton",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__ = lazy_exports(__name__, _EXPORTS)

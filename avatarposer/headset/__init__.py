@@ -7,11 +7,14 @@
 * ``calibration``: floor, standing height, body scale and arm span of one user, from the log
   (:class:`Calibration`); ``offsets``: device-to-joint offsets from a T-pose of device poses.
 """
-from .calibration import Calibration, CalibrationError, calibrate
-from .devices import CONVENTIONS, DeviceOffsets, device_to_joint_poses, joint_to_device_poses
-from .features import TrackerSignals, load_tracker_log, save_tracker_log
-from .resample import resample_tracker_signals
+from .._lazy import lazy_exports
 
-__all__ = ["CONVENTIONS", "Calibration", "CalibrationError", "DeviceOffsets", "TrackerSignals", "calibrate",
-           "device_to_joint_poses", "joint_to_device_poses", "load_tracker_log", "resample_tracker_signals",
-           "save_tracker_log"]
+_EXPORTS = {
+    "Calibration": "calibration", "CalibrationError": "calibration", "calibrate": "calibration",
+    "CONVENTIONS": "devices", "DeviceOffsets": "devices", "device_to_joint_poses": "devices",
+    "joint_to_device_poses": "devices",
+    "TrackerSignals": "features", "load_tracker_log": "features", "save_tracker_log": "features",
+    "resample_tracker_signals": "resample",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__ = lazy_exports(__name__, _EXPORTS)

@@ -7,9 +7,12 @@
 * ``onnx_step``: the one-frame step as int8 ONNX for streaming.
 * ``train``: ``avatarposer train``, read top to bottom.
 """
-from .checkpoint import CheckpointError, load_checkpoint, save_weights
-from .networks import AvatarPoser, CausalAvatarPoser, build_model
-from .predictor import Predictor
+from .._lazy import lazy_exports
 
-__all__ = ["AvatarPoser", "CausalAvatarPoser", "CheckpointError", "Predictor", "build_model", "load_checkpoint",
-           "save_weights"]
+_EXPORTS = {
+    "CheckpointError": "checkpoint", "load_checkpoint": "checkpoint", "save_weights": "checkpoint",
+    "AvatarPoser": "networks", "CausalAvatarPoser": "networks", "build_model": "networks",
+    "Predictor": "predictor",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__ = lazy_exports(__name__, _EXPORTS)

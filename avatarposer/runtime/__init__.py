@@ -4,7 +4,11 @@
   floor contact, arm IK, the motion at the log's timestamps (``avatarposer demo --input log.csv``).
 * ``streaming``: :class:`StreamingPoser`: the same, one frame at a time (``avatarposer live serve``).
 """
-from .pipeline import TrackerPrediction, predict_from_trackers
-from .streaming import StreamingPoser, StreamPose
+from .._lazy import lazy_exports
 
-__all__ = ["StreamPose", "StreamingPoser", "TrackerPrediction", "predict_from_trackers"]
+_EXPORTS = {
+    "TrackerPrediction": "pipeline", "predict_from_trackers": "pipeline",
+    "StreamPose": "streaming", "StreamingPoser": "streaming",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__ = lazy_exports(__name__, _EXPORTS)
