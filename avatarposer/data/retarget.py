@@ -633,10 +633,11 @@ def _bone_directions(prep: "_Prepared", j: int) -> list[tuple[np.ndarray, np.nda
 
 
 def _twist_angle(rot: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    """(...,3,3) -> (...,) twist [rad] about unit ``axis`` of the swing-twist decomposition
+    """(...,3,3) -> (...,) twist [rad] in [-pi, pi] about unit ``axis`` of the swing-twist decomposition
     ``R = S T_axis(angle)`` (``S`` with its axis perpendicular to ``axis``)."""
     q = Rotation.from_matrix(rot.reshape(-1, 3, 3)).as_quat()  # xyzw
-    return 2.0 * np.arctan2(q[:, :3] @ axis, q[:, 3]).reshape(rot.shape[:-2])
+    sign = np.where(q[:, 3] < 0, -1.0, 1.0)  # the quaternion with w >= 0: half the angle within [-pi/2, pi/2]
+    return 2.0 * np.arctan2(sign * (q[:, :3] @ axis), sign * q[:, 3]).reshape(rot.shape[:-2])
 
 
 def _median_local(prep: "_Prepared", s: int, k: int) -> np.ndarray:
@@ -1117,9 +1118,8 @@ def _share_forearm_twist(local: np.ndarray, rest: np.ndarray) -> tuple[np.ndarra
         b = b / np.linalg.norm(b)
         sign = 1.0 if b[0] >= 0 else -1.0  # b runs along +x (left arm) or -x (right): twist = sign * x hinge
         (wlo, whi), (elo, ehi) = (np.radians(joint_ranges_deg(JOINT_NAMES[j])[0]) for j in (wrist, elbow))
-        wrap = lambda angle: np.angle(np.exp(1j * angle))  # noqa: E731  (-pi, pi]
-        tau_wrist = sign * wrap(-_twist_angle(np.swapaxes(local[:, wrist], -1, -2), b))  # in the x hinge's sense
-        tau_elbow = sign * wrap(_twist_angle(local[:, elbow], b))
+        tau_wrist = sign * -_twist_angle(np.swapaxes(local[:, wrist], -1, -2), b)  # in the x hinge's sense
+        tau_elbow = sign * _twist_angle(local[:, elbow], b)
         phi = tau_wrist - np.clip(tau_wrist, wlo, whi)  # the wrist's excess ...
         phi = np.clip(phi, np.minimum(elo - tau_elbow, 0.0), np.maximum(ehi - tau_elbow, 0.0))  # ... the elbow takes
         rows = np.flatnonzero(np.abs(phi) > 1e-9)
