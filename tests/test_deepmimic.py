@@ -26,6 +26,7 @@ from avatarposer.data.deepmimic import (HUMANOID3D, MAPPED_JOINTS, POSITION_MAP,
                                         load_deepmimic_character, read_deepmimic_frames, save_deepmimic)
 from avatarposer.data.floor import floor_height, sole_points
 from avatarposer.data.motion import Motion
+from avatarposer.data.repair import twist_angle
 from avatarposer.geometry.skeleton import BODY_TO_WORLD, JOINT_NAMES, check_rest_plausible
 from avatarposer.data.synthetic import synthetic_motion
 from mjcf import joint_ranges_deg
@@ -215,15 +216,22 @@ def _source_rotation(clip, joint: str) -> Rotation:
 def test_joint_ranges_and_even_spine_split(real):
     """No constructed joint leaves the humanoid's ranges by more than 5 deg on any frame; the one-to-one
     joints do only where the file's own rotation does (a knee bent 158 deg in a get-up, ankles dorsiflexed
-    64 deg in a landing). Spine1-3 are one even split; knees and elbows pure hinges."""
+    64 deg in a landing). Spine1-3 are one even split; elbows pure hinges; knees hinges but for the tibial
+    twist (at most the knee's 20 deg) that an ankle turned beyond its range hands on (``repair``)."""
     beyond = {}
     for name, (clip, motion, _) in real.items():
         np.testing.assert_allclose(motion.poses[:, 3], motion.poses[:, 6], atol=1e-9)
         np.testing.assert_allclose(motion.poses[:, 3], motion.poses[:, 9], atol=1e-9)
         np.testing.assert_allclose(motion.poses[:, 12], motion.poses[:, 15], atol=1e-9)
-        for knee in (4, 5):  # flexion about +x only; elbows about -y (left) and +y (right)
-            assert np.abs(motion.poses[:, knee, 1:]).max() < 1e-6
-        assert np.abs(motion.poses[:, 18:20][..., [0, 2]]).max() < 1e-6
+        local = motion.local_rotmats()
+        for knee, ankle in ((4, 7), (5, 8)):
+            shin = motion.rest_joints[ankle] - motion.rest_joints[knee]
+            shin = shin / np.linalg.norm(shin)
+            twist = twist_angle(local[:, knee], shin)
+            assert np.degrees(np.abs(twist)).max() <= 20.0 + 1e-6, name
+            swing = Rotation.from_matrix(local[:, knee] @ Rotation.from_rotvec(-twist[:, None] * shin).as_matrix())
+            assert np.abs(swing.as_rotvec()[:, 1:]).max() < 1e-6  # flexion about +x only
+        assert np.abs(motion.poses[:, 18:20][..., [0, 2]]).max() < 1e-6  # elbows about -y (left) and +y (right)
         frames = _same_times(clip, motion)
         for j, joint in enumerate(JOINT_NAMES[1:], 1):
             excess = _excess_deg(Rotation.from_rotvec(motion.poses[frames, j]), joint_ranges_deg(joint))
@@ -231,7 +239,9 @@ def test_joint_ranges_and_even_spine_split(real):
                 continue
             assert joint not in CONSTRUCTED, (name, joint, excess.max())
             source = _excess_deg(_source_rotation(clip, joint)[frames], joint_ranges_deg(joint))
-            np.testing.assert_allclose(excess, source, atol=0.01, err_msg=f"{name} {joint}")
+            assert (excess <= source + 0.01).all(), f"{name} {joint}"
+            if not joint.endswith("ankle"):  # only an ankle hands some of its excess on
+                np.testing.assert_allclose(excess, source, atol=0.01, err_msg=f"{name} {joint}")
             beyond.setdefault(joint, []).append(name)
     # What the sources do: ankles (dorsiflexion), hips, shoulders and knees, in flips, dances, get-ups.
     assert set(beyond) <= {"left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle",

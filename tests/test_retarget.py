@@ -13,8 +13,8 @@ from avatarposer.data import retarget
 from avatarposer.data.bvh import parse_bvh, write_bvh
 from avatarposer.data.motion import Motion
 from avatarposer.data.retarget import (RetargetError, bvh_global_positions, calibrate_tpose, detect_joint_map,
-                                       export_bvh, load_joint_map, repair_impossible_rotations, retarget_bvh)
-from avatarposer.geometry.rotations import geodesic_angle_np, matrix_to_axis_angle_np
+                                       export_bvh, load_joint_map, retarget_bvh)
+from avatarposer.geometry.rotations import geodesic_angle_np
 from avatarposer.geometry.skeleton import (BODY_TO_WORLD, HINGE_FLEXION_AXES, JOINT_NAMES, NEUTRAL_REST_JOINTS, PARENTS,
                                            Skeleton, joint_range_excess_deg)
 
@@ -331,7 +331,11 @@ def test_real_clips_meet_the_quality_bar(bandai_bvh_dir):
             k = bvh.names.index(name)
             ours = geodesic_angle_np(rot[i, smpl], rot[j, smpl])
             theirs = geodesic_angle_np(src_rot[i, k], src_rot[j, k])
-            assert np.degrees(np.abs(ours - theirs)).max() < 2.0, (path.name, name)
+            diff = np.degrees(np.abs(ours - theirs))
+            if smpl == 15:
+                assert diff.max() < 2.0, (path.name, name)
+            else:  # a hand beyond the wrist's range turns back into it (a few frames, by at most ~12 deg each)
+                assert np.median(diff) < 1.0 and diff.max() < 25.0, (path.name, name, diff.max())
         assert 1.3 < motion.skeleton.height < 1.9  # a plausible adult
     # The rig's stored calibration was made on this standing frame: upright pelvis, trunk near rest (the
     # spine's split and the neck's median bone come from the clip).
@@ -395,73 +399,3 @@ def test_acrnn_daz_clips_import_with_no_flags_within_the_joint_ranges(acrnn_bvh_
         assert (excess > 5.0).any(1).mean() < 0.12, clip
         assert np.abs(planted_heel_toe_difference(motion)).max() < 0.005, clip  # planted feet lie flat
         assert 1.4 < motion.skeleton.height < 2.0
-
-
-def _walk_local():
-    from avatarposer.data.synthetic import synthetic_motion
-
-    walk = synthetic_motion("walk", seconds=2.0, fps=60.0)
-    return walk.local_rotmats(), walk.rest_joints
-
-
-def test_clean_motion_is_not_repaired():
-    local, rest = _walk_local()
-    out, counts = repair_impossible_rotations(local, rest, 60.0)
-    np.testing.assert_array_equal(out, local)
-    assert counts == {"forearm_twist": 0, "flipped": 0, "bridged": 0}
-
-
-def test_a_wrist_twisted_past_its_range_hands_the_excess_to_its_elbow():
-    """A straight left arm, its hand pronated 120 deg on the wrist (range 80): the elbow takes the 40 deg beyond,
-    about the forearm's bone; every joint position and the hand's frame stay, and the arm stays in range.
-    Bent 90 deg, the elbow cannot take it (its twist hinge turns the upper arm), and the wrist keeps it."""
-    local, rest = _walk_local()
-    bone = (rest[20] - rest[18]) / np.linalg.norm(rest[20] - rest[18])
-    local[:, 18] = np.eye(3)
-    twisted = local.copy()
-    twisted[:, 20] = Rotation.from_rotvec(np.radians(120) * bone).as_matrix() @ twisted[:, 20]
-    assert (joint_range_excess_deg(twisted)[:, 20] > 30).all()
-    out, counts = repair_impossible_rotations(twisted, rest, 60.0)
-    assert counts["forearm_twist"] == len(local) and counts["flipped"] == counts["bridged"] == 0
-    excess = joint_range_excess_deg(out)
-    assert excess[:, [18, 20]].max() < 5.0, excess[:, [18, 20]].max(0)
-    pose = lambda m: Motion(matrix_to_axis_angle_np(m), np.zeros((len(m), 3)), rest, 60.0).forward_kinematics()
-    (p0, r0), (p1, r1) = pose(twisted), pose(out)
-    np.testing.assert_allclose(p1, p0, atol=1e-9)
-    np.testing.assert_allclose(r1[:, 20], r0[:, 20], atol=1e-9)  # the hand's frame
-    np.testing.assert_array_equal(out[:, 21], local[:, 21])  # the other arm, in range, untouched
-
-    bent = twisted.copy()
-    bent[:, 18] = Rotation.from_rotvec([0.0, -np.pi / 2, 0.0]).as_matrix()  # flexion: -y for the left elbow
-    out, counts = repair_impossible_rotations(bent, rest, 60.0)
-    assert counts["forearm_twist"] == 0 and joint_range_excess_deg(out)[:, 18].max() < 1e-6
-
-
-def test_a_head_turned_half_round_on_the_neck_is_turned_back_with_positions_kept():
-    # salsa/06 of the acRNN set: the capture's head faces backwards on every frame.
-    local, rest = _walk_local()
-    bone = (rest[15] - rest[12]) / np.linalg.norm(rest[15] - rest[12])
-    flipped = local.copy()
-    flipped[:, 15] = flipped[:, 15] @ Rotation.from_rotvec(np.pi * bone).as_matrix()
-    assert (joint_range_excess_deg(flipped)[:, 15] > 45).all()
-    out, counts = repair_impossible_rotations(flipped, rest, 60.0)
-    assert counts["flipped"] == len(local) and (joint_range_excess_deg(out)[:, [12, 15]] <= 45).all()
-    head_up = lambda m: Motion(matrix_to_axis_angle_np(m), np.zeros((len(m), 3)), rest, 60.0).forward_kinematics()
-    np.testing.assert_allclose(head_up(out)[0], head_up(flipped)[0], atol=1e-9)  # no joint moved
-
-
-def test_a_flip_that_comes_and_goes_is_taken_out_and_a_short_glitch_is_bridged():
-    local, rest = _walk_local()
-    broken = local.copy()
-    half = Rotation.from_rotvec([np.pi, 0.0, 0.0]).as_matrix()
-    broken[40:70, 7] = broken[40:70, 7] @ half  # the left ankle flips for 0.5 s, then back
-    broken[90:95, 18] = Rotation.from_rotvec([0.0, 2.5, 0.0]).as_matrix()  # 5 frames of a lost elbow: bent backwards
-    out, counts = repair_impossible_rotations(broken, rest, 60.0)
-    assert np.degrees(geodesic_angle_np(out[40:70, 7], local[40:70, 7])).max() < 1.0  # the flip, not the motion
-    assert counts["flipped"] + counts["bridged"] == 35  # a constant 5-frame glitch also reads as a flip
-    assert np.degrees(geodesic_angle_np(out[90:95, 18], local[90:95, 18])).max() < 5.0
-
-    broken = local.copy()
-    broken[90:95, 18] = Rotation.random(5, random_state=1).as_matrix() @ Rotation.from_rotvec([0, 2.5, 0]).as_matrix()
-    out, counts = repair_impossible_rotations(broken, rest, 60.0)
-    assert counts["bridged"] >= 1 and (joint_range_excess_deg(out[88:97])[:, 18] <= 45).all()

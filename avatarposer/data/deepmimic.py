@@ -74,6 +74,7 @@ from ..geometry.skeleton import (BODY_TO_WORLD, BONE_LENGTH_RANGE, FPS_RANGE, MA
                                  clip_text, joint_index)
 from ..geometry.splines import interpolate_positions, interpolate_rotations
 from .motion import DEFAULT_FPS, Motion, MotionFileError
+from .repair import repair_impossible_rotations
 
 MAX_FILE_BYTES = 1 << 28  # [bytes] 256 MiB: ~300,000 humanoid3d frames (40 min at 120 Hz)
 SNIFF_BYTES = 1 << 16  # bytes :func:`is_deepmimic_file` reads
@@ -534,14 +535,19 @@ def load_deepmimic(path: str | os.PathLike, character: str | os.PathLike | DeepM
         character: its character file (``humanoid3d.txt``) or a parsed one; None: humanoid3d.
 
     The height is the file's (DeepMimic's ground y = 0 is the world's z = 0); ``data import`` then applies
-    the floor rule. Raises :class:`DeepMimicError` naming the file and the problem, also for a motion
-    that is not a plausible body (:meth:`Motion.check_plausible`).
+    the floor rule. The local rotations go through ``repair.repair_impossible_rotations``, as every imported
+    rig's (an ankle's turn beyond its range goes to the knee's twist, which a revolute knee lacks). Raises
+    :class:`DeepMimicError` naming the file and the problem, also for a motion that is not a plausible body
+    (:meth:`Motion.check_plausible`).
     """
     if character is not None and not isinstance(character, DeepMimicCharacter):
         character = load_deepmimic_character(character)
     clip = read_deepmimic_frames(path, character)
     try:
-        return clip_to_motion(clip, character, str(path)).check_plausible(str(path))
+        motion = clip_to_motion(clip, character, str(path))
+        local, _ = repair_impossible_rotations(motion.local_rotmats(), motion.rest_joints, motion.fps)
+        poses = Rotation.from_matrix(local.reshape(-1, 3, 3)).as_rotvec().reshape(local.shape[:2] + (3,))
+        return dataclasses.replace(motion, poses=poses).check_plausible(str(path))
     except DeepMimicError:
         raise
     except MotionFileError as exc:

@@ -81,12 +81,11 @@ from scipy.spatial.transform import Rotation
 
 from ..geometry.fk import tree_fk
 from ..geometry.skeleton import (BODY_TO_WORLD, InputError, FOOT_JOINTS, FPS_RANGE, HEAD, HINGE_FLEXION_AXES,
-                                 JOINT_NAMES, NEUTRAL_REST_JOINTS, NUM_JOINTS, PARENTS, joint_range_excess_deg,
-                                 joint_ranges_deg)
-from ..geometry.splines import slerp, true_runs
+                                 JOINT_NAMES, NEUTRAL_REST_JOINTS, NUM_JOINTS, PARENTS)
 from .bvh import BvhError, BvhFile, parse_bvh, write_bvh
 from .floor import place_on_floor, planted_mask
 from .motion import DEFAULT_FPS, Motion
+from .repair import MIN_BONE_M as _MIN_BONE_M, repair_impossible_rotations, twist_angle
 
 MAPS_DIR = Path(__file__).resolve().parent / "maps"
 BUILTIN_MAPS: tuple[str, ...] = ("bandai_namco", "character_creator", "cmu", "daz", "mixamo", "smpl")
@@ -113,7 +112,6 @@ _LANDMARK_PATTERNS = {kind: re.compile(pattern) for kind, pattern in (
     ("right_eye", r"(^|[^a-z]|base)(r|right)eye$"), ("head_top", r"headtop|headend$"),
     ("big_toe", r"bigtoe1$"), ("pinky_toe", r"(pinky|little)toe1$"))}
 _PRIMARY_FIRST = (0, 7, 8, 10, 11, HEAD, 20, 21)  # their first direction is matched exactly, the others fitted
-_MIN_BONE_M = 1e-5  # shorter bone vectors carry no direction (zero End Sites)
 _PARALLEL_SIN = np.sin(np.radians(10.0))  # directions closer than this fix one axis only
 _LEFT_HIP, _RIGHT_HIP, _LEFT_ANKLE, _RIGHT_ANKLE = 1, 2, 7, 8
 Y_UP_TO_Z_UP = BODY_TO_WORLD  # x->x, y->z, z->-y
@@ -632,14 +630,6 @@ def _bone_directions(prep: "_Prepared", j: int) -> list[tuple[np.ndarray, np.nda
             if np.linalg.norm(u) > _MIN_BONE_M]
 
 
-def _twist_angle(rot: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    """(...,3,3) -> (...,) twist [rad] in [-pi, pi] about unit ``axis`` of the swing-twist decomposition
-    ``R = S T_axis(angle)`` (``S`` with its axis perpendicular to ``axis``)."""
-    q = Rotation.from_matrix(rot.reshape(-1, 3, 3)).as_quat()  # xyzw
-    sign = np.where(q[:, 3] < 0, -1.0, 1.0)  # the quaternion with w >= 0: half the angle within [-pi/2, pi/2]
-    return 2.0 * np.arctan2(sign * (q[:, :3] @ axis), sign * q[:, 3]).reshape(rot.shape[:-2])
-
-
 def _median_local(prep: "_Prepared", s: int, k: int) -> np.ndarray:
     """(3,) [m] median over the clip of source joint ``k``'s position in source joint ``s``'s local frame."""
     g_t = np.swapaxes(prep.rot[:, s], -1, -2)
@@ -772,7 +762,7 @@ def _calibrate(prep: "_Prepared", refine_map: bool = False) -> tuple[np.ndarray,
         elif pairs:  # one bone direction: swing onto the rest direction, twist with zero circular mean
             axis = pairs[0][1] if trunk_dir is None else trunk_dir
             swing = Rotation.align_vectors([axis], [units[0]])[0].as_matrix().T
-            twist = _twist_angle(np.swapaxes(parent, -1, -2) @ base @ swing, axis)
+            twist = twist_angle(np.swapaxes(parent, -1, -2) @ base @ swing, axis)
             phi = -np.arctan2(np.sin(twist).sum(), np.cos(twist).sum())
             calib[j] = swing @ Rotation.from_rotvec(phi * axis).as_matrix()
             how[j] = "twist" if trunk_dir is None else "twist+trunk"
@@ -877,8 +867,8 @@ def _share_neck_twist(prep: "_Prepared", glob: np.ndarray, rest: np.ndarray, how
     b = b / np.linalg.norm(b)
     neck = np.swapaxes(glob[:, 9], -1, -2) @ glob[:, 12]
     head = np.swapaxes(glob[:, 12], -1, -2) @ glob[:, HEAD]
-    tau_neck = _twist_angle(neck, b)
-    tau_head = -_twist_angle(np.swapaxes(head, -1, -2), b)
+    tau_neck = twist_angle(neck, b)
+    tau_head = -twist_angle(np.swapaxes(head, -1, -2), b)
     phi = np.angle(np.exp(1j * (tau_head - tau_neck))) / 2
     glob = glob.copy()
     glob[:, 12] = glob[:, 12] @ Rotation.from_rotvec(phi[:, None] * b).as_matrix()
@@ -1048,176 +1038,6 @@ def retarget_bvh(path: str | os.PathLike, joint_map=None, fps: float | None = No
     if not keep_height:
         motion = place_on_floor(motion)
     return motion.resample(DEFAULT_FPS if fps is None else fps)
-
-
-# A local rotation this far beyond the humanoid's (anatomical) range is no pose a person makes: a capture's
-# solver flipped the joint (a head turned 180 deg on the neck) or lost it for a few frames.
-IMPOSSIBLE_EXCESS_DEG = 45.0
-# [deg] a twist flip of a joint with a child is kept only where it puts both within this of their ranges (a leaf's,
-# which turns only the leaf: where it is no longer impossible)
-FLIPPED_EXCESS_DEG = 5.0
-MAX_GLITCH_SECONDS = 0.5  # [s] longer impossible stretches are kept (and the range check reports them)
-# A stretch entered by a jump of more than FLIP_JUMP_DEG in one frame and left by the opposite jump (the two
-# within FLIP_CLOSE_DEG of each other) is a flip of the capture: the jump is taken out of the whole stretch.
-FLIP_JUMP_DEG, FLIP_CLOSE_DEG = 90.0, 30.0
-
-
-def _jump(rotations: np.ndarray, t: int) -> np.ndarray:
-    """(3,3) the jump into frame ``t`` of (T,3,3) rotations, in the joint's frame: frame ``t`` against its
-    prediction at the angular velocity of frames t-2, t-1 (the motion's own step is not part of the jump)."""
-    predicted = rotations[t - 1] @ (rotations[t - 2].T @ rotations[t - 1]) if t >= 2 else rotations[t - 1]
-    return predicted.T @ rotations[t]
-
-
-def _angle(rotation: np.ndarray) -> float:
-    """[rad] the angle of a (3,3) rotation matrix."""
-    return float(np.arccos(np.clip((np.trace(rotation) - 1) / 2, -1.0, 1.0)))
-
-
-def _children_of(j: int) -> list[int]:
-    return [c for c in range(1, NUM_JOINTS) if PARENTS[c] == j]
-
-
-def _share_twist_with_neck(local: np.ndarray, rest: np.ndarray) -> np.ndarray:
-    """(N,22,3,3) local rotations with the neck turned about its bone so that its twist and the head's are
-    equal (their sum and every position kept): :func:`_share_neck_twist` on local rotations."""
-    b = rest[HEAD] - rest[12]
-    if np.linalg.norm(b) < _MIN_BONE_M:
-        return local
-    b = b / np.linalg.norm(b)
-    tau_neck = _twist_angle(local[:, 12], b)
-    tau_head = -_twist_angle(np.swapaxes(local[:, HEAD], -1, -2), b)
-    turn = Rotation.from_rotvec((np.angle(np.exp(1j * (tau_head - tau_neck))) / 2)[:, None] * b).as_matrix()
-    local = local.copy()
-    local[:, 12] = local[:, 12] @ turn
-    local[:, HEAD] = np.swapaxes(turn, -1, -2) @ local[:, HEAD]
-    return local
-
-
-def _share_forearm_twist(local: np.ndarray, rest: np.ndarray) -> tuple[np.ndarray, int]:
-    """(T,22,3,3) local rotations with each wrist's twist beyond its range handed to its elbow; frames changed.
-
-    A forearm pronates along its length, but a rig's hand joint often carries the whole turn, past the
-    wrist's twist range (``JOINT_RANGES_DEG``: x, the forearm's axis). The excess twist about the forearm's
-    rest bone ``b`` (elbow -> wrist) moves to the elbow, as far as the elbow's own twist range allows: the
-    elbow turns by ``phi`` about ``b`` and the wrist by ``-phi`` (the elbow's twist from its rotation
-    ``S T_b``, the wrist's from ``T_b S``, as :func:`_share_neck_twist`). Every joint position and the hand's
-    frame are unchanged; a wrist within its range is untouched. The elbow's twist hinge (x, before its
-    flexion) turns the upper arm, which is the forearm's axis only while the elbow is nearly straight: where
-    the whole ``phi`` would put the elbow more than ``FLIPPED_EXCESS_DEG`` beyond its range (a bent elbow's
-    other hinges), the largest of 3/4, 1/2 and 1/4 of it that does not is taken, or none, and the wrist
-    keeps the rest. On the first 60 Bandai clips this took the frames with a wrist over 5 deg beyond its
-    range from 5.6 / 5.2 % to 3.4 / 4.7 % (right / left; waves), ``scripts/check_joint_ranges.py``.
-    """
-    local = local.copy()
-    changed = np.zeros(len(local), bool)
-    for elbow, wrist in ((18, 20), (19, 21)):
-        b = rest[wrist] - rest[elbow]
-        if not np.isfinite(b).all() or np.linalg.norm(b) < _MIN_BONE_M:
-            continue
-        b = b / np.linalg.norm(b)
-        sign = 1.0 if b[0] >= 0 else -1.0  # b runs along +x (left arm) or -x (right): twist = sign * x hinge
-        (wlo, whi), (elo, ehi) = (np.radians(joint_ranges_deg(JOINT_NAMES[j])[0]) for j in (wrist, elbow))
-        tau_wrist = sign * -_twist_angle(np.swapaxes(local[:, wrist], -1, -2), b)  # in the x hinge's sense
-        tau_elbow = sign * _twist_angle(local[:, elbow], b)
-        phi = tau_wrist - np.clip(tau_wrist, wlo, whi)  # the wrist's excess ...
-        phi = np.clip(phi, np.minimum(elo - tau_elbow, 0.0), np.maximum(ehi - tau_elbow, 0.0))  # ... the elbow takes
-        rows = np.flatnonzero(np.abs(phi) > 1e-9)
-        if not rows.size:
-            continue
-        pair = np.broadcast_to(np.eye(3), (len(rows), NUM_JOINTS, 3, 3)).copy()  # only these two joints count
-        pair[:, elbow], pair[:, wrist] = local[rows, elbow], local[rows, wrist]
-        before = joint_range_excess_deg(pair)
-        best = pair.copy()
-        taken = np.zeros(len(rows), bool)
-        for scale in (1.0, 0.75, 0.5, 0.25):
-            turn = Rotation.from_rotvec((scale * sign * phi[rows])[:, None] * b).as_matrix()
-            trial = pair.copy()
-            trial[:, elbow] = pair[:, elbow] @ turn
-            trial[:, wrist] = np.swapaxes(turn, -1, -2) @ pair[:, wrist]
-            excess = joint_range_excess_deg(trial)
-            ok = ~taken & (excess[:, elbow] <= np.maximum(before[:, elbow], FLIPPED_EXCESS_DEG)) \
-                & (excess[:, wrist] < before[:, wrist])
-            best[ok], taken = trial[ok], taken | ok
-        local[rows, elbow], local[rows, wrist] = best[:, elbow], best[:, wrist]
-        changed[rows[taken]] = True
-    return local, int(changed.sum())
-
-
-def repair_impossible_rotations(local: np.ndarray, rest: np.ndarray, fps: float) -> tuple[np.ndarray, dict[str, int]]:
-    """Undo a capture's twist flips and bridge its short glitches: local rotations a body can make.
-
-    First each wrist's twist beyond its range goes to its elbow (:func:`_share_forearm_twist`: the forearm
-    turns along its length; positions and the hand's frame unchanged). Then, per joint, frames whose local rotation lies more than ``IMPOSSIBLE_EXCESS_DEG`` beyond the range
-    (``skeleton.joint_range_excess_deg``) are repaired in two ways, in this order:
-
-    1. **twist flip**: a half turn about the bone to the joint's only child (a leaf: the bone from its
-       parent), given back by the child, so that every joint position is unchanged. Kept on the frames
-       where it brings the joint and its child within ``FLIPPED_EXCESS_DEG`` of their ranges (a leaf,
-       which has none: below ``IMPOSSIBLE_EXCESS_DEG``; the head's turn is then shared with the neck again).
-    2. **glitch**: a remaining stretch of at most ``MAX_GLITCH_SECONDS`` between good frames is replaced
-       by the slerp of the joint's rotation between them (its descendants move with it).
-
-    Args:
-        local: (T,22,3,3) local rotations; rest: (22,3) [m] rest joints; fps: [Hz] frame rate.
-
-    Returns:
-        the repaired (T,22,3,3) rotations and counts ``{"forearm_twist": frames, "flipped": frames,
-        "bridged": frames}`` (the last two over joints).
-    """
-    local, shared = _share_forearm_twist(np.array(local, dtype=np.float64), rest)
-    counts = {"forearm_twist": shared, "flipped": 0, "bridged": 0}
-    excess = joint_range_excess_deg(local)
-    if not (excess > IMPOSSIBLE_EXCESS_DEG).any():
-        return local, counts
-    for j in range(1, NUM_JOINTS):
-        bad = excess[:, j] > IMPOSSIBLE_EXCESS_DEG
-        if not bad.any():
-            continue
-        children = _children_of(j)
-        bone = rest[children[0]] - rest[j] if len(children) == 1 else rest[j] - rest[PARENTS[j]]
-        if np.linalg.norm(bone) > _MIN_BONE_M:
-            half = Rotation.from_rotvec(np.pi * bone / np.linalg.norm(bone)).as_matrix()
-            trial = local[bad].copy()
-            trial[:, j] = trial[:, j] @ half
-            if len(children) == 1:
-                trial[:, children[0]] = half.T @ trial[:, children[0]]
-            if j == HEAD:  # the turn then shared by the neck and head again (``_share_neck_twist``)
-                trial = _share_twist_with_neck(trial, rest)
-            trial_excess = joint_range_excess_deg(trial)
-            keep = trial_excess[:, j] <= (FLIPPED_EXCESS_DEG if children else IMPOSSIBLE_EXCESS_DEG)
-            if len(children) == 1:
-                keep &= trial_excess[:, children[0]] <= np.maximum(FLIPPED_EXCESS_DEG, excess[bad, children[0]])
-            rows = np.flatnonzero(bad)[keep]
-            local[rows] = trial[keep]
-            counts["flipped"] += int(keep.sum())
-            excess[rows] = trial_excess[keep]
-            bad = excess[:, j] > IMPOSSIBLE_EXCESS_DEG
-        longest = int(round(MAX_GLITCH_SECONDS * fps))
-        for start, stop in true_runs(bad):  # bad frames start..stop-1
-            if start == 0 and stop == len(local):
-                continue
-            # A flip: the rotation jumps by F into the stretch and by about F^-1 out of it (or the clip ends).
-            jump_in = _jump(local[:, j], start) if start else None
-            jump_out = _jump(local[::-1, j], len(local) - stop) if stop < len(local) else None
-            flip = jump_in if jump_out is None else jump_out if jump_in is None else \
-                Rotation.from_matrix(np.stack([jump_in, jump_out])).mean().as_matrix()  # their errors average out
-            closes = (jump_in is None or jump_out is None) or _angle(jump_in.T @ jump_out) < np.radians(FLIP_CLOSE_DEG)
-            if _angle(flip) > np.radians(FLIP_JUMP_DEG) and closes:
-                fixed = local[start:stop].copy()
-                fixed[:, j] = fixed[:, j] @ flip.T
-                if (joint_range_excess_deg(fixed)[:, j] <= IMPOSSIBLE_EXCESS_DEG).mean() > 0.5:
-                    local[start:stop] = fixed
-                    counts["flipped"] += int(stop - start)
-                    continue
-            if start == 0 or stop == len(local) or stop - start > longest:
-                continue
-            w = (np.arange(start, stop) - (start - 1)) / (stop - start + 1)
-            ends = Rotation.from_matrix(local[[start - 1, stop], j])
-            local[start:stop, j] = slerp(ends[[0] * len(w)], ends[[1] * len(w)], w).as_matrix()
-            counts["bridged"] += int(stop - start)
-        # (Column j of ``excess`` is stale now; no later joint reads it: each reads its own and its child's.)
-    return local, counts
 
 
 def _file_fps(bvh: BvhFile) -> float:

@@ -263,13 +263,15 @@ def check_root_speed(trans, fps: float, where: str = "motion", scale: float = 1.
 # arm and collar and abducts the left hip; y < 0 flexes the left elbow and swings the left arm forward.
 # Values after the AAOS normal ranges (Greene & Heckman 1994), the spine split over three segments; the
 # elbow's x range is forearm pronation/supination, which SMPL puts into the elbow and wrist rotations.
+# The ankle's dorsiflexion is the loaded one, 40 deg (the weight-bearing lunge test's norm, about 10 deg past
+# AAOS's unloaded 20-30): runs, landings and deep knee bends reach it (Bandai runs, DeepMimic jumps at 35-39).
 # The MuJoCo humanoid's hinge limits (mjcf) and the importers' range checks both read this one table.
 JOINT_RANGES_DEG: dict[str, tuple[tuple[float, float], ...]] = {
     "left_hip": ((-125, 30), (-45, 45), (-30, 50)),
     "spine1": ((-30, 45), (-30, 30), (-30, 30)),
     "left_knee": ((-5, 150), (-20, 20), (-10, 10)),
     "spine2": ((-20, 30), (-20, 20), (-20, 20)),
-    "left_ankle": ((-30, 50), (-30, 30), (-35, 35)),
+    "left_ankle": ((-40, 50), (-30, 30), (-35, 35)),
     "spine3": ((-20, 30), (-20, 20), (-20, 20)),
     "left_foot": ((-60, 30), (-10, 10), (-10, 10)),
     "neck": ((-40, 50), (-50, 50), (-35, 35)),
@@ -322,17 +324,24 @@ def _best_angle(m: np.ndarray, axis: int, lo: np.ndarray, hi: np.ndarray) -> np.
 
 def joint_range_excess_deg(local_rotmats: np.ndarray, sweeps: int = 40) -> np.ndarray:
     """(T,22) [deg] how far each joint's local rotation lies beyond its range: the angle to the nearest rotation
-    the range allows (0 inside; the root's column is 0).
+    the range allows (:func:`nearest_in_range`; 0 inside; the root's column is 0).
 
     Args:
         local_rotmats: (T,22,3,3) local joint rotations (``Motion.local_rotmats``).
         sweeps: coordinate-ascent sweeps for the rotations whose Euler angles lie outside the range.
+    """
+    return nearest_in_range(local_rotmats, sweeps)[1]
+
+
+def nearest_in_range(local_rotmats: np.ndarray, sweeps: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest rotation each joint's range allows: (T,22,3,3) rotations (the input where it is inside; the
+    root's unchanged) and (T,22) [deg] the angle from each input rotation to it.
 
     The range is the box ``joint_ranges_deg`` of intrinsic XYZ Euler angles ``R = Rx(a) Ry(b) Rz(c)``, the
     humanoid's hinge order. A rotation with either of its Euler solutions in the box is inside. Otherwise
     the nearest allowed rotation maximises ``trace(R_allowed^T R)``, found by exact coordinate ascent (each
-    angle in turn, in closed form within its range) from both solutions, from their y angles alone and from
-    zero, clipped to the box.
+    angle in turn, in closed form within its range, ``sweeps`` times) from both solutions, from their y angles
+    alone and from zero, clipped to the box.
     So a rotation near gimbal lock (an elbow bent 90 deg about y), whose Euler x and z are arbitrary, counts
     by its distance, not by its angles.
     """
@@ -342,7 +351,8 @@ def joint_range_excess_deg(local_rotmats: np.ndarray, sweeps: int = 40) -> np.nd
 
     local = np.asarray(local_rotmats, dtype=np.float64)
     t = local.shape[0]
-    out = np.zeros((t, NUM_JOINTS))
+    excess = np.zeros((t, NUM_JOINTS))
+    nearest = local.copy()
     goal = local[:, 1:].reshape(-1, 3, 3)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Gimbal lock detected")
@@ -355,11 +365,13 @@ def joint_range_excess_deg(local_rotmats: np.ndarray, sweeps: int = 40) -> np.nd
     hi = np.broadcast_to(ranges[None, :, :, 1], (t, NUM_JOINTS - 1, 3)).reshape(-1, 3)
     inside = ((euler >= lo) & (euler <= hi)).all(1) | ((other >= lo) & (other <= hi)).all(1)
     cos_best = np.ones(len(goal))
+    best = goal.copy()
     todo = np.flatnonzero(~inside)
     if todo.size:
         g, lo, hi = goal[todo], lo[todo], hi[todo]
         g_t = np.swapaxes(g, -1, -2)
-        cos_best[todo] = -1.0
+        cos_todo = np.full(len(todo), -2.0)
+        best_todo = np.empty_like(g)
         starts = [euler[todo], other[todo], np.zeros_like(lo)]
         starts += [start * [0.0, 1.0, 0.0] for start in starts[:2]]  # near gimbal lock: x and z from zero
         for start in starts:
@@ -373,10 +385,14 @@ def joint_range_excess_deg(local_rotmats: np.ndarray, sweeps: int = 40) -> np.nd
                 ry = axis_rotations(1, e[:, 1])
                 e[:, 2] = _best_angle(tr(ry) @ tr(rx) @ g, 2, lo[:, 2], hi[:, 2])
                 rz = axis_rotations(2, e[:, 2])
-            trace = np.einsum("nij,nji->n", rx @ ry @ rz, g_t)
-            cos_best[todo] = np.maximum(cos_best[todo], np.clip((trace - 1.0) / 2.0, -1.0, 1.0))
-    out[:, 1:] = np.degrees(np.arccos(cos_best)).reshape(t, NUM_JOINTS - 1)
-    return out
+            allowed = rx @ ry @ rz
+            cos = np.clip((np.einsum("nij,nji->n", allowed, g_t) - 1.0) / 2.0, -1.0, 1.0)
+            better = cos > cos_todo
+            cos_todo[better], best_todo[better] = cos[better], allowed[better]
+        cos_best[todo], best[todo] = cos_todo, best_todo
+    excess[:, 1:] = np.degrees(np.arccos(cos_best)).reshape(t, NUM_JOINTS - 1)
+    nearest[:, 1:] = best.reshape(t, NUM_JOINTS - 1, 3, 3)
+    return nearest, excess
 
 
 def head_to_toe_span(rest_joints: np.ndarray) -> float:
