@@ -216,8 +216,9 @@ def _source_rotation(clip, joint: str) -> Rotation:
 def test_joint_ranges_and_even_spine_split(real):
     """No constructed joint leaves the humanoid's ranges by more than 5 deg on any frame; the one-to-one
     joints do only where the file's own rotation does (a knee bent 158 deg in a get-up, ankles dorsiflexed
-    64 deg in a landing). Spine1-3 are one even split; elbows pure hinges; knees hinges but for the tibial
-    twist (at most the knee's 20 deg) that an ankle turned beyond its range hands on (``repair``)."""
+    64 deg in a landing). Spine1-3 are one even split; knees and elbows hinges but for the twist a joint
+    beyond its range hands on (``repair``): the ankle's to the knee (at most its 20 deg), the shoulder's to the
+    elbow (at most 90)."""
     beyond = {}
     for name, (clip, motion, _) in real.items():
         np.testing.assert_allclose(motion.poses[:, 3], motion.poses[:, 6], atol=1e-9)
@@ -231,7 +232,13 @@ def test_joint_ranges_and_even_spine_split(real):
             assert np.degrees(np.abs(twist)).max() <= 20.0 + 1e-6, name
             swing = Rotation.from_matrix(local[:, knee] @ Rotation.from_rotvec(-twist[:, None] * shin).as_matrix())
             assert np.abs(swing.as_rotvec()[:, 1:]).max() < 1e-6  # flexion about +x only
-        assert np.abs(motion.poses[:, 18:20][..., [0, 2]]).max() < 1e-6  # elbows about -y (left) and +y (right)
+        for shoulder, elbow in ((16, 18), (17, 19)):  # the humerus' twist the elbow may take, then its flexion
+            upper = motion.rest_joints[elbow] - motion.rest_joints[shoulder]
+            upper = upper / np.linalg.norm(upper)
+            twist = -twist_angle(np.swapaxes(local[:, elbow], -1, -2), upper)
+            assert np.degrees(np.abs(twist)).max() <= 90.0 + 1e-6, name
+            flexion = Rotation.from_matrix(Rotation.from_rotvec(-twist[:, None] * upper).as_matrix() @ local[:, elbow])
+            assert np.abs(flexion.as_rotvec()[:, [0, 2]]).max() < 1e-6  # about -y (left) and +y (right)
         frames = _same_times(clip, motion)
         for j, joint in enumerate(JOINT_NAMES[1:], 1):
             excess = _excess_deg(Rotation.from_rotvec(motion.poses[frames, j]), joint_ranges_deg(joint))

@@ -577,7 +577,16 @@ def motion_to_clip(motion: Motion, character: DeepMimicCharacter | None = None) 
         u, m, w = (ch.index(n) for n in (upper, middle, lower))
         down = ch.offsets[m] / np.linalg.norm(ch.offsets[m])
         d1, d2 = glob[:, u] @ down, glob[:, m] @ (ch.offsets[w] / np.linalg.norm(ch.offsets[w]))
-        side = np.einsum("ti,ti->t", np.cross(d1, d2), glob[:, u, :, 2])  # towards +z, the hinge axis
+        # A bent limb: turn the upper bone about itself so that its hinge axis (z) is the bend's normal (the
+        # nearer sign), which takes a twist the motion has below the hinge (SMPL's elbow x) into the upper bone.
+        normal = np.cross(d1, d2)
+        bent = np.linalg.norm(normal, axis=-1) > 1e-3
+        if bent.any():
+            z, n = glob[bent, u, :, 2], normal[bent] / np.linalg.norm(normal[bent], axis=-1, keepdims=True)
+            n *= np.where(np.einsum("ti,ti->t", n, z) < 0, -1.0, 1.0)[:, None]
+            turn = np.arctan2(np.einsum("ti,ti->t", np.cross(z, n), d1[bent]), np.einsum("ti,ti->t", z, n))
+            glob[bent, u] = axis_angle_to_matrix_np(turn[:, None] * d1[bent]) @ glob[bent, u]
+        side = np.einsum("ti,ti->t", normal, glob[:, u, :, 2])  # towards +z, the hinge axis
         bend = np.arccos(np.clip(np.einsum("ti,ti->t", d1, d2), -1.0, 1.0))
         angle = np.where(side == 0, sign, np.sign(side)) * bend
         hinge = quaternion_to_matrix_np(_hinge(angle))
