@@ -377,6 +377,20 @@ def test_malformed_joint_map_files_raise_retarget_errors(tmp_path):
 
 
 @pytest.mark.shared
+def test_real_bandai_clips_import_within_the_joint_ranges(bandai_bvh_dir):
+    """After the repair (``data/repair.py``) no joint of the five mixed Bandai clips is more than 5 deg beyond
+    the humanoid's range, but on a few frames of a run's ankles (0.11 % of frames over every 8th clip of the
+    set, 13 % on the worst run; ``docs/retargeting.md``)."""
+    over = {}
+    for path in sorted(bandai_bvh_dir.glob("*.bvh")):
+        excess = joint_range_excess_deg(retarget_bvh(path, fps=30).local_rotmats())
+        over[path.stem] = float((excess > 5.0).any(1).mean())
+        if "run" not in path.stem:
+            assert excess.max() < 5.0, (path.stem, JOINT_NAMES[int(excess.max(0).argmax())])
+    assert over["dataset-2_run_active_001"] < 0.15 and np.mean(list(over.values())) < 0.03, over
+
+
+@pytest.mark.shared
 def test_acrnn_daz_clips_import_with_no_flags_within_the_joint_ranges(acrnn_bvh_dir):
     """The acRNN CMU clips (Daz rig: hip, abdomen, chest, neck, head, l/rShldr, ...; two spine segments, no toe
     joint) import with no flags; ``fps_in`` reads the salsa clip at its true 60 Hz (its header says 120)."""
@@ -395,7 +409,6 @@ def test_acrnn_daz_clips_import_with_no_flags_within_the_joint_ranges(acrnn_bvh_
         excess = joint_range_excess_deg(local)
         trunk = [3, 6, 9, 12, 13, 14, 15, 1, 2, 4, 5, 18, 19]  # spine, neck, collars, head, hips, knees, elbows
         assert excess[:, trunk].max() < 5.0, (clip, JOINT_NAMES[trunk[int(excess[:, trunk].max(0).argmax())]])
-        # The rest: shoulders turned out past 90 deg (salsa's raised arms) and a few ankle extremes.
-        assert (excess > 5.0).any(1).mean() < 0.12, clip
+        assert (excess > 5.0).any(1).mean() < 0.01, clip  # (0.0 on both; 8.2 % over the whole acRNN set)
         assert np.abs(planted_heel_toe_difference(motion)).max() < 0.005, clip  # planted feet lie flat
         assert 1.4 < motion.skeleton.height < 2.0
