@@ -59,7 +59,7 @@ def _children_of(j: int) -> list[int]:
 
 def _share_twist_with_neck(local: np.ndarray, rest: np.ndarray) -> np.ndarray:
     """(N,22,3,3) local rotations with the neck turned about its bone so that its twist and the head's are
-    equal (their sum and every position kept): :func:`_share_neck_twist` on local rotations."""
+    equal (their sum and every position kept): ``retarget._share_neck_twist`` on local rotations."""
     b = rest[HEAD] - rest[12]
     if np.linalg.norm(b) < MIN_BONE_M:
         return local
@@ -92,7 +92,7 @@ def _share_limb_twist(local: np.ndarray, rest: np.ndarray) -> tuple[np.ndarray, 
     often carries the whole turn, past the wrist's or ankle's twist range. The excess twist about the rest
     bone ``b`` (elbow -> wrist, knee -> ankle) moves to the parent, as far as the parent's own twist range
     allows: the parent turns by ``phi`` about ``b`` and the child by ``-phi`` (the parent's twist from its
-    rotation ``S T_b``, the child's from ``T_b S``, as :func:`_share_neck_twist`). Every joint position and
+    rotation ``S T_b``, the child's from ``T_b S``, as ``retarget._share_neck_twist``). Every joint position and
     the hand's or foot's frame are unchanged; a child within its range is untouched.
 
     The knee's y hinge comes after its flexion, so it turns the shin about its own length at any bend. The
