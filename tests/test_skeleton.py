@@ -158,6 +158,31 @@ def test_joint_range_excess_is_the_angle_to_the_nearest_allowed_rotation():
     np.testing.assert_allclose(S.joint_ranges_deg("right_hip"), [[-125, 30], [-45, 45], [-50, 30]])
 
 
+def test_nearest_in_range_is_inside_at_the_excess_and_keeps_what_is_inside():
+    """``nearest_in_range``: a rotation inside its range comes back unchanged; one outside comes back inside
+    (no excess left), at the angle ``joint_range_excess_deg`` reports, and no farther than the input's Euler
+    angles clipped to the box (the naive projection)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    local = Rotation.random(40 * 22, random_state=4).as_matrix().reshape(40, 22, 3, 3)
+    local[:20] = np.eye(3) @ Rotation.from_rotvec(rng.normal(0, 0.1, (20 * 22, 3))).as_matrix().reshape(20, 22, 3, 3)
+    nearest, excess = S.nearest_in_range(local)
+    np.testing.assert_allclose(excess, S.joint_range_excess_deg(local), atol=1e-9)
+    inside = excess == 0
+    assert inside[:20].mean() > 0.8 and (~inside[20:]).mean() > 0.5  # both kinds are tested
+    np.testing.assert_array_equal(nearest[inside], local[inside])
+    np.testing.assert_allclose(S.joint_range_excess_deg(nearest), 0.0, atol=1e-4)  # (arccos near 1)
+    angle = np.degrees(Rotation.from_matrix(np.swapaxes(nearest, -1, -2) @ local).magnitude())
+    np.testing.assert_allclose(angle.reshape(40, 22), excess, atol=1e-4)
+    for j in range(1, 22):  # the clipped Euler angles: allowed, and never nearer
+        ranges = np.radians(S.joint_ranges_deg(S.JOINT_NAMES[j]))
+        clipped = np.clip(Rotation.from_matrix(local[20:, j]).as_euler("XYZ"), ranges[:, 0], ranges[:, 1])
+        naive = Rotation.from_euler("XYZ", clipped).as_matrix()
+        naive_angle = np.degrees(Rotation.from_matrix(np.swapaxes(naive, -1, -2) @ local[20:, j]).magnitude())
+        assert (excess[20:, j] <= naive_angle + 1e-6).all(), S.JOINT_NAMES[j]
+
+
 # ------------------------------------------------------------ body measures ---
 
 def test_sole_and_head_height_of_the_neutral_skeleton():
