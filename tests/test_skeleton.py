@@ -183,6 +183,20 @@ def test_nearest_in_range_is_inside_at_the_excess_and_keeps_what_is_inside():
         assert (excess[20:, j] <= naive_angle + 1e-6).all(), S.JOINT_NAMES[j]
 
 
+def test_nearest_in_range_of_some_joints_is_their_columns_of_the_whole():
+    from scipy.spatial.transform import Rotation
+
+    local = Rotation.random(30 * 22, random_state=5).as_matrix().reshape(30, 22, 3, 3)
+    whole_nearest, whole_excess = S.nearest_in_range(local)
+    nearest, excess = S.nearest_in_range(local, joints=(16, 20))
+    np.testing.assert_array_equal(excess[:, [16, 20]], whole_excess[:, [16, 20]])
+    np.testing.assert_array_equal(nearest[:, [16, 20]], whole_nearest[:, [16, 20]])
+    assert (np.delete(excess, [16, 20], axis=1) == 0).all() and (excess[:, [16, 20]] > 0).any()
+    np.testing.assert_array_equal(np.delete(nearest, [16, 20], axis=1), np.delete(local, [16, 20], axis=1))
+    with pytest.raises(S.SkeletonError, match="joints must be SMPL-22 joints 1-21"):
+        S.joint_range_excess_deg(local, joints=(0, 3))
+
+
 # ------------------------------------------------------------ body measures ---
 
 def test_sole_and_head_height_of_the_neutral_skeleton():

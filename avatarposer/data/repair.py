@@ -28,7 +28,6 @@ def twist_angle(rot: np.ndarray, axis: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(sign * (q[:, :3] @ axis), sign * q[:, 3]).reshape(rot.shape[:-2])
 
 
-
 # A local rotation this far beyond the humanoid's (anatomical) range is no pose a person makes: a capture's
 # solver flipped the joint (a head turned 180 deg on the neck) or lost it for a few frames.
 IMPOSSIBLE_EXCESS_DEG = 45.0
@@ -73,14 +72,14 @@ def _share_twist_with_neck(local: np.ndarray, rest: np.ndarray) -> np.ndarray:
     return local
 
 
-# (parent, child, hinge, most excess): the limbs whose child may hand twist beyond its range to its parent.
-# The child's ``hinge`` (an index of ``JOINT_RANGES_DEG``) turns about the bone from parent to child; so does
-# the parent's. A child further beyond its range than ``most excess`` [deg] is not shared from: a foot turned
-# over 45 deg past the ankle's range is the capture's flip (``repair_impossible_rotations`` takes it out),
-# while a rig's hand joint may carry the forearm's whole pronation (up to 170 deg with the elbow's twist).
-TWIST_SHARING_LIMBS: tuple[tuple[int, int, int, float], ...] = (
-    (18, 20, 0, 180.0), (19, 21, 0, 180.0),  # elbow <- wrist: the forearm pronates along its length (x)
-    (4, 7, 1, IMPOSSIBLE_EXCESS_DEG), (5, 8, 1, IMPOSSIBLE_EXCESS_DEG),  # knee <- ankle: tibial rotation (y)
+# (kind, parent, child, hinge, most excess): the limbs whose child may hand twist beyond its range to its
+# parent. The child's ``hinge`` (an index of ``JOINT_RANGES_DEG``) turns about the bone from parent to child;
+# so does the parent's. A child further beyond its range than ``most excess`` [deg] is not shared from: a foot
+# turned over 45 deg past the ankle's range is the capture's flip (``repair_impossible_rotations`` takes it
+# out), while a rig's hand joint may carry the forearm's whole pronation (up to 170 deg with the elbow's twist).
+TWIST_SHARING_LIMBS: tuple[tuple[str, int, int, int, float], ...] = (
+    ("forearm_twist", 18, 20, 0, 180.0), ("forearm_twist", 19, 21, 0, 180.0),  # elbow <- wrist: pronation (x)
+    ("shin_twist", 4, 7, 1, IMPOSSIBLE_EXCESS_DEG), ("shin_twist", 5, 8, 1, IMPOSSIBLE_EXCESS_DEG),  # knee <- ankle (y)
 )
 
 
@@ -102,8 +101,8 @@ def _share_limb_twist(local: np.ndarray, rest: np.ndarray) -> tuple[np.ndarray, 
     or none, and the child keeps the rest. Figures: ``docs/retargeting.md`` (Joint ranges).
     """
     local = local.copy()
-    changed = {"forearm_twist": np.zeros(len(local), bool), "shin_twist": np.zeros(len(local), bool)}
-    for parent, child, hinge, most_excess in TWIST_SHARING_LIMBS:
+    changed = {kind: np.zeros(len(local), bool) for kind, *_ in TWIST_SHARING_LIMBS}
+    for kind, parent, child, hinge, most_excess in TWIST_SHARING_LIMBS:
         b = rest[child] - rest[parent]
         if not np.isfinite(b).all() or np.linalg.norm(b) < MIN_BONE_M:
             continue
@@ -113,30 +112,30 @@ def _share_limb_twist(local: np.ndarray, rest: np.ndarray) -> tuple[np.ndarray, 
         tau_child = sign * -twist_angle(np.swapaxes(local[:, child], -1, -2), b)  # in the hinge's sense
         tau_parent = sign * twist_angle(local[:, parent], b)
         phi = tau_child - np.clip(tau_child, clo, chi)  # the child's excess ...
-        phi = np.clip(phi, np.minimum(plo - tau_parent, 0.0), np.maximum(phi_ - tau_parent, 0.0))  # ... the parent takes
+        # ... as far as the parent takes it
+        phi = np.clip(phi, np.minimum(plo - tau_parent, 0.0), np.maximum(phi_ - tau_parent, 0.0))
         rows = np.flatnonzero(np.abs(phi) > 1e-9)
         if not rows.size:
             continue
-        pair = np.broadcast_to(np.eye(3), (len(rows), NUM_JOINTS, 3, 3)).copy()  # only these two joints count
-        pair[:, parent], pair[:, child] = local[rows, parent], local[rows, child]
-        before = joint_range_excess_deg(pair)
+        pair = (parent, child)
+        before = joint_range_excess_deg(local[rows], joints=pair)
         keep = before[:, child] <= most_excess
-        rows, pair, before = rows[keep], pair[keep], before[keep]
+        rows, before = rows[keep], before[keep]
         if not rows.size:
             continue
-        best = pair.copy()
+        best = local[rows].copy()
         taken = np.zeros(len(rows), bool)
         for scale in (1.0, 0.75, 0.5, 0.25):
             turn = Rotation.from_rotvec((scale * sign * phi[rows])[:, None] * b).as_matrix()
-            trial = pair.copy()
-            trial[:, parent] = pair[:, parent] @ turn
-            trial[:, child] = np.swapaxes(turn, -1, -2) @ pair[:, child]
-            excess = joint_range_excess_deg(trial)
+            trial = local[rows].copy()
+            trial[:, parent] = trial[:, parent] @ turn
+            trial[:, child] = np.swapaxes(turn, -1, -2) @ trial[:, child]
+            excess = joint_range_excess_deg(trial, joints=pair)
             ok = ~taken & (excess[:, parent] <= np.maximum(before[:, parent], FLIPPED_EXCESS_DEG)) \
                 & (excess[:, child] < before[:, child])
             best[ok], taken = trial[ok], taken | ok
-        local[rows, parent], local[rows, child] = best[:, parent], best[:, child]
-        changed["forearm_twist" if hinge == 0 else "shin_twist"][rows[taken]] = True
+        local[rows] = best
+        changed[kind][rows[taken]] = True
     return local, {kind: int(rows.sum()) for kind, rows in changed.items()}
 
 
@@ -159,31 +158,30 @@ def _share_upper_arm_twist(local: np.ndarray, rest: np.ndarray) -> tuple[np.ndar
     """
     local = local.copy()
     changed = np.zeros(len(local), bool)
+    # Once for both arms: turning one arm leaves the other shoulder as it was.
+    shoulder_excess = joint_range_excess_deg(local, joints=[s for s, _ in UPPER_ARMS])
     for shoulder, elbow in UPPER_ARMS:
         b = rest[elbow] - rest[shoulder]
         if not np.isfinite(b).all() or np.linalg.norm(b) < MIN_BONE_M:
             continue
         b = b / np.linalg.norm(b)
-        rows = np.flatnonzero(joint_range_excess_deg(local)[:, shoulder] > 0.0)
+        rows = np.flatnonzero(shoulder_excess[:, shoulder] > 0.0)
         if not rows.size:
             continue
-        pair = np.broadcast_to(np.eye(3), (len(rows), NUM_JOINTS, 3, 3)).copy()  # only these two joints count
-        pair[:, shoulder], pair[:, elbow] = local[rows, shoulder], local[rows, elbow]
         trials, worst = [], []
         for phi in np.radians(UPPER_ARM_TWISTS_DEG):  # the smallest turns first
             turn = Rotation.from_rotvec(phi * b).as_matrix()
-            trial = pair.copy()
-            trial[:, shoulder] = pair[:, shoulder] @ turn
-            trial[:, elbow] = turn.T @ pair[:, elbow]
-            trials.append(trial)
-            worst.append(joint_range_excess_deg(trial)[:, [shoulder, elbow]].max(1))
+            trial = local[rows].copy()
+            trial[:, shoulder] = trial[:, shoulder] @ turn
+            trial[:, elbow] = turn.T @ trial[:, elbow]
+            trials.append(trial[:, [shoulder, elbow]])
+            worst.append(joint_range_excess_deg(trial, joints=(shoulder, elbow))[:, [shoulder, elbow]].max(1))
         worst = np.stack(worst)  # (phis, rows)
         pick = np.argmax(worst <= worst.min(0) + 0.5, axis=0)  # the first (smallest |phi|) near the least
         pick = np.where(worst[pick, np.arange(len(rows))] < worst[0] - 1e-9, pick, 0)
         for k in np.unique(pick[pick > 0]):
             at = np.flatnonzero(pick == k)
-            local[rows[at], shoulder] = trials[k][at, shoulder]
-            local[rows[at], elbow] = trials[k][at, elbow]
+            local[rows[at], shoulder], local[rows[at], elbow] = trials[k][at, 0], trials[k][at, 1]
             changed[rows[at]] = True
     return local, int(changed.sum())
 
@@ -267,7 +265,7 @@ def repair_impossible_rotations(local: np.ndarray, rest: np.ndarray, fps: float)
             local[start:stop, j] = slerp(ends[[0] * len(w)], ends[[1] * len(w)], w).as_matrix()
             counts["bridged"] += int(stop - start)
         # (Column j of ``excess`` is stale now; no later joint reads it: each reads its own and its child's.)
-    nearest, excess = nearest_in_range(local)
+    nearest, excess = nearest_in_range(local, joints=HAND_JOINTS)
     beyond = excess[:, HAND_JOINTS] > 0.0  # (T,2)
     for k, wrist in enumerate(HAND_JOINTS):  # leaves of SMPL-22: the hand's frame alone turns
         local[beyond[:, k], wrist] = nearest[beyond[:, k], wrist]

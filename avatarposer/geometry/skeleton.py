@@ -322,20 +322,22 @@ def _best_angle(m: np.ndarray, axis: int, lo: np.ndarray, hi: np.ndarray) -> np.
     return np.where(best <= hi, best, ends)
 
 
-def joint_range_excess_deg(local_rotmats: np.ndarray, sweeps: int = 40) -> np.ndarray:
+def joint_range_excess_deg(local_rotmats: np.ndarray, sweeps: int = 40, joints=None) -> np.ndarray:
     """(T,22) [deg] how far each joint's local rotation lies beyond its range: the angle to the nearest rotation
     the range allows (:func:`nearest_in_range`; 0 inside; the root's column is 0).
 
     Args:
         local_rotmats: (T,22,3,3) local joint rotations (``Motion.local_rotmats``).
         sweeps: coordinate-ascent sweeps for the rotations whose Euler angles lie outside the range.
+        joints: the joints to measure (default: all but the root); the other columns are 0.
     """
-    return nearest_in_range(local_rotmats, sweeps)[1]
+    return nearest_in_range(local_rotmats, sweeps, joints)[1]
 
 
-def nearest_in_range(local_rotmats: np.ndarray, sweeps: int = 40) -> tuple[np.ndarray, np.ndarray]:
+def nearest_in_range(local_rotmats: np.ndarray, sweeps: int = 40, joints=None) -> tuple[np.ndarray, np.ndarray]:
     """The nearest rotation each joint's range allows: (T,22,3,3) rotations (the input where it is inside; the
-    root's unchanged) and (T,22) [deg] the angle from each input rotation to it.
+    root's, and that of a joint not in ``joints``, unchanged) and (T,22) [deg] the angle from each input
+    rotation to it (0 for those). ``joints``: the joints to bring into range (default: all but the root).
 
     The range is the box ``joint_ranges_deg`` of intrinsic XYZ Euler angles ``R = Rx(a) Ry(b) Rz(c)``, the
     humanoid's hinge order. A rotation with either of its Euler solutions in the box is inside. Otherwise
@@ -351,18 +353,21 @@ def nearest_in_range(local_rotmats: np.ndarray, sweeps: int = 40) -> tuple[np.nd
 
     local = np.asarray(local_rotmats, dtype=np.float64)
     t = local.shape[0]
+    cols = list(range(1, NUM_JOINTS)) if joints is None else [int(j) for j in joints]
+    if not all(0 < j < NUM_JOINTS for j in cols):
+        raise SkeletonError(f"joints must be SMPL-22 joints 1-21 (the root has no range), got {cols}")
     excess = np.zeros((t, NUM_JOINTS))
     nearest = local.copy()
-    goal = local[:, 1:].reshape(-1, 3, 3)
+    goal = local[:, cols].reshape(-1, 3, 3)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Gimbal lock detected")
         euler = Rotation.from_matrix(goal).as_euler("XYZ")
     other = euler + np.array([np.pi, 0.0, np.pi])
     other[:, 1] = np.pi - euler[:, 1]
     other = (other + np.pi) % (2 * np.pi) - np.pi
-    ranges = np.radians(np.stack([joint_ranges_deg(n) for n in JOINT_NAMES[1:]]))  # (21,3,2)
-    lo = np.broadcast_to(ranges[None, :, :, 0], (t, NUM_JOINTS - 1, 3)).reshape(-1, 3)
-    hi = np.broadcast_to(ranges[None, :, :, 1], (t, NUM_JOINTS - 1, 3)).reshape(-1, 3)
+    ranges = np.radians(np.stack([joint_ranges_deg(JOINT_NAMES[j]) for j in cols]))  # (J,3,2)
+    lo = np.broadcast_to(ranges[None, :, :, 0], (t, len(cols), 3)).reshape(-1, 3)
+    hi = np.broadcast_to(ranges[None, :, :, 1], (t, len(cols), 3)).reshape(-1, 3)
     inside = ((euler >= lo) & (euler <= hi)).all(1) | ((other >= lo) & (other <= hi)).all(1)
     cos_best = np.ones(len(goal))
     best = goal.copy()
@@ -390,8 +395,8 @@ def nearest_in_range(local_rotmats: np.ndarray, sweeps: int = 40) -> tuple[np.nd
             better = cos > cos_todo
             cos_todo[better], best_todo[better] = cos[better], allowed[better]
         cos_best[todo], best[todo] = cos_todo, best_todo
-    excess[:, 1:] = np.degrees(np.arccos(cos_best)).reshape(t, NUM_JOINTS - 1)
-    nearest[:, 1:] = best.reshape(t, NUM_JOINTS - 1, 3, 3)
+    excess[:, cols] = np.degrees(np.arccos(cos_best)).reshape(t, len(cols))
+    nearest[:, cols] = best.reshape(t, len(cols), 3, 3)
     return nearest, excess
 
 
