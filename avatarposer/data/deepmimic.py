@@ -67,8 +67,8 @@ from scipy.spatial.transform import Rotation
 
 from ..atomic import write_text
 from ..geometry.fk import tree_fk
-from ..geometry.rotations import (axis_angle_to_matrix_np, matrix_to_quaternion_np, quat_wxyz_to_xyzw,
-                                  quaternion_to_matrix_np)
+from ..geometry.rotations import (axis_angle_to_matrix_np, matrix_to_axis_angle_np, matrix_to_quaternion_np,
+                                  quat_wxyz_to_xyzw, quaternion_to_matrix_np)
 from ..geometry.skeleton import (BODY_TO_WORLD, BONE_LENGTH_RANGE, FPS_RANGE, MAX_FRAMES, MAX_POSITION,
                                  MAX_RESAMPLE_RATIO, MAX_REST_COORD, MAX_ROTVEC_NORM, NEUTRAL_REST_JOINTS, NUM_JOINTS,
                                  clip_text, joint_index)
@@ -546,8 +546,7 @@ def load_deepmimic(path: str | os.PathLike, character: str | os.PathLike | DeepM
     try:
         motion = clip_to_motion(clip, character, str(path))
         local, _ = repair_impossible_rotations(motion.local_rotmats(), motion.rest_joints, motion.fps)
-        poses = Rotation.from_matrix(local.reshape(-1, 3, 3)).as_rotvec().reshape(local.shape[:2] + (3,))
-        return dataclasses.replace(motion, poses=poses).check_plausible(str(path))
+        return dataclasses.replace(motion, poses=matrix_to_axis_angle_np(local)).check_plausible(str(path))
     except DeepMimicError:
         raise
     except MotionFileError as exc:
